@@ -18,9 +18,10 @@ payloads and hundreds of mutations of them, that both accept the same payloads w
 
 from __future__ import annotations
 
+import re
 import types
 from collections.abc import Callable
-from typing import Annotated, Any, Literal, Union, get_args, get_origin
+from typing import Annotated, Any, Literal, Optional, Union, get_args, get_origin
 
 import annotated_types
 import msgspec
@@ -66,13 +67,49 @@ def _meta(metadata: list[Any]) -> dict[str, Any]:
     return out
 
 
+PATTERN_MEMO_SIZE = 4096
+"""Distinct strings remembered per pattern as matching; past this the memory starts afresh."""
+
+
+class _Pattern:
+    """A string pattern checked in Python with a memory of the strings that matched. A fleet sends
+    the same few robot ids, run ids and labels over and over; msgspec would run the regex on each
+    (1.7 us of its 3.9 us per observation), a set lookup is ~50 ns. Bounded, so unique strings sent
+    on purpose cannot grow it without limit."""
+
+    def __init__(self, pattern: str) -> None:
+        self.regex = re.compile(pattern)
+        self.matched: set[str] = set()
+
+    def check(self, name: str, text: str) -> None:
+        if text in self.matched:
+            return
+        if self.regex.search(text) is None:  # msgspec's own test: search, with ^ and \Z anchors
+            raise ValueError(f"{name}: {text!r} does not match {self.regex.pattern!r}")
+        if len(self.matched) >= PATTERN_MEMO_SIZE:
+            self.matched.clear()
+        self.matched.add(text)
+
+
+def _without_pattern(annotation: Any) -> tuple[Any, str | None]:
+    """``Annotated[str, ...]`` with a pattern: the msgspec type with its other constraints, and the
+    pattern; ``(None, None)`` for anything else (msgspec checks that as it is)."""
+    if get_origin(annotation) is Annotated and get_args(annotation)[0] is str:
+        meta = _meta(list(get_args(annotation)[1:]))
+        pattern = meta.pop("pattern", None)
+        if pattern is not None:
+            return (Annotated[str, msgspec.Meta(**meta)] if meta else str), pattern
+    return None, None
+
+
 class _Builder:
     """Struct types per model, built once each (nested models are shared)."""
 
     def __init__(self) -> None:
         self.structs: dict[type[WireModel], type[msgspec.Struct]] = {}
-        self.checks: dict[type[msgspec.Struct], tuple[list[Callable], list[str]]] = {}
-        """Per struct: its model's after-validators, and the fields that hold structs with checks."""
+        self.checks: dict[type[msgspec.Struct], tuple[list[Callable], list[str], list]] = {}
+        """Per struct: its model's after-validators, the fields that hold structs with checks, and
+        the string fields (or dict keys: ``True``) whose patterns are checked in Python."""
 
     def type_of(self, annotation: Any) -> Any:
         origin, args = get_origin(annotation), get_args(annotation)
@@ -111,11 +148,19 @@ class _Builder:
                 raise UnsupportedModel(f"{model.__name__}: a {decorator.info.mode!r} model validator")
             after.append(decorator.func)
         fields = []
+        patterns: list[tuple[str, bool, _Pattern]] = []
         for name, info in model.model_fields.items():
             if info.alias not in (None, name):
                 raise UnsupportedModel(f"{model.__name__}.{name}: an alias")
             meta = _meta(info.metadata)
             kind = self.type_of(info.annotation)
+            if "pattern" in meta and info.annotation in (str, Optional[str]):
+                patterns.append((name, False, _Pattern(meta.pop("pattern"))))
+            elif get_origin(info.annotation) is dict:
+                key_type, key_pattern = _without_pattern(get_args(info.annotation)[0])
+                if key_pattern is not None:
+                    kind = dict[key_type, self.type_of(get_args(info.annotation)[1])]
+                    patterns.append((name, True, _Pattern(key_pattern)))
             if meta:
                 kind = Annotated[kind, msgspec.Meta(**meta)]
             if info.default is PydanticUndefined:
@@ -130,13 +175,21 @@ class _Builder:
                                    forbid_unknown_fields=True, gc=False)
         self.structs[model] = struct
         nested = [name for name, info in model.model_fields.items()
-                  if any(self.checks[self.structs[m]] != ([], []) for m in _models_in(info.annotation))]
-        self.checks[struct] = (after, nested)
+                  if any(self.checks[self.structs[m]] != ([], [], []) for m in _models_in(info.annotation))]
+        self.checks[struct] = (after, nested, patterns)
         return struct
 
     def check(self, value: Any) -> None:
-        """Run the after-validators of every model in a decoded value, innermost first."""
-        after, nested = self.checks[type(value)]
+        """Check the patterns and run the after-validators of every model in a decoded value,
+        innermost first."""
+        after, nested, patterns = self.checks[type(value)]
+        for name, keys, pattern in patterns:
+            text = getattr(value, name)
+            if keys:
+                for key in text:
+                    pattern.check(name, key)
+            elif text is not None:
+                pattern.check(name, text)
         for name in nested:
             inner = getattr(value, name)
             for item in inner if isinstance(inner, tuple) else (inner,):

@@ -16,8 +16,8 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+import msgspec
 import numpy as np
-import pydantic_core
 
 from schemas.base import SCHEMA_VERSION
 from schemas.map import (
@@ -151,35 +151,43 @@ class MapState:
                     ) -> BatchResult:
         """Fuse each new observation; duplicates (by robot, run, seq) are skipped and counted.
 
-        Bookkeeping (progress, run statistics) goes observation by observation; the map itself is
-        updated for the whole batch at once (`TerrainGrid.fuse`)."""
+        Progress goes observation by observation; run statistics group by group, in batch order (the
+        same sums as one by one); the map itself is updated for the whole batch at once
+        (`TerrainGrid.fuse`)."""
         result = BatchResult()
         fresh: list[TerrainObservation] = []
+        progress = self.progress
         for obs in observations:
             key = (obs.robot_id, obs.run_id)
-            prog = self.progress.get(key)
+            prog = progress.get(key)
             if prog is None:
-                prog = self.progress[key] = Progress()
+                prog = progress[key] = Progress()
             elif prog.contains(obs.seq):
                 result.duplicates += 1
                 continue
             prog.add(obs.seq)
             prog.observations += 1
             prog.last_applied_unix_s = now_unix_s
-            result.progress.add(key)
-            result.applied.append((obs.robot_id, obs.run_id, obs.seq))
             fresh.append(obs)
-            gkey = (obs.run_id, obs.label, speed_bin(obs.speed_mps))
+        result.applied = [(obs.robot_id, obs.run_id, obs.seq) for obs in fresh]
+        result.progress = {(obs.robot_id, obs.run_id) for obs in fresh}
+        by_group: dict[GroupKey, list[TerrainObservation]] = {}
+        by_run: dict[str, list[TerrainObservation]] = {}
+        for obs in fresh:
+            by_group.setdefault((obs.run_id, obs.label, speed_bin(obs.speed_mps)), []).append(obs)
+            by_run.setdefault(obs.run_id, []).append(obs)
+        for gkey, members in by_group.items():
             group = self.groups.get(gkey)
             if group is None:
-                group = self.groups[gkey] = GroupAccumulator(label=obs.label, bin=gkey[2])
-            group.add(obs)
-            run = self.runs.get(obs.run_id)
+                group = self.groups[gkey] = GroupAccumulator(label=gkey[1], bin=gkey[2])
+            group.add_many(members)
+        for run_id, members in by_run.items():
+            run = self.runs.get(run_id)
             if run is None:
-                run = self.runs[obs.run_id] = RunAccumulator(run_id=obs.run_id)
-            run.add(obs)
-            result.groups.add(gkey)
-            result.runs.add(obs.run_id)
+                run = self.runs[run_id] = RunAccumulator(run_id=run_id)
+            run.add_many(members)
+        result.groups = set(by_group)
+        result.runs = set(by_run)
         if not fresh:
             return result
         self.observations_applied += len(fresh)
@@ -214,8 +222,9 @@ class MapState:
 
     def update_payloads(self, result: BatchResult, now_unix_s: float) -> list[bytes]:
         """The batch as `MapUpdate` JSON: one message, split only so each lists at most `MAX_UPDATE_CELLS`
-        cells and observations. Serialised straight from the map's own (already validated) values,
-        without building a model per cell: that was most of a batch's cost."""
+        cells and observations. Serialised straight from the map's own (already validated, finite)
+        values by msgspec, without building a model per cell: that was most of a batch's cost, and
+        msgspec's encoder takes half of pydantic-core's time on these plain dicts."""
         if not result.applied:
             return []
         cells = sorted(result.cells)
@@ -224,7 +233,7 @@ class MapState:
         for i in range(chunks):
             part = cells[i * MAX_UPDATE_CELLS : (i + 1) * MAX_UPDATE_CELLS]
             refs = result.applied[i * MAX_UPDATE_CELLS : (i + 1) * MAX_UPDATE_CELLS]
-            out.append(pydantic_core.to_json({
+            out.append(msgspec.json.encode({
                 "schema_version": SCHEMA_VERSION, "update_seq": self.update_seq, "time_unix_s": now_unix_s,
                 "resolution_m": self.grid.resolution_m,
                 "applied": [{"schema_version": SCHEMA_VERSION, "robot_id": robot, "run_id": run, "seq": seq}

@@ -1,4 +1,4 @@
-"""Per-run statistics, accumulated one observation at a time (the paper's Fig. 12-15 per run).
+"""Per-run statistics, accumulated a batch of observations at a time (the paper's Fig. 12-15 per run).
 
 Windows are grouped by run, terrain label and speed bin. Each group keeps sums (so mean and pooled
 std are exact however many windows arrive) and a bounded reservoir of window mean torques per wheel
@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -49,18 +50,28 @@ class WheelAccumulator:
     sum_ecc: float = 0.0
     reservoir: list[float] = field(default_factory=list)
 
-    def add(self, stats: WheelStats, slot: int) -> None:
-        """Add one window; ``slot`` in [0, n] decides reservoir replacement (algorithm R)."""
-        self.n += 1
-        self.sum_mean += stats.mean_torque_nm
-        self.sum_mean2 += stats.mean_torque_nm**2
-        self.sum_var += stats.std_torque_nm**2
-        self.sum_cr += stats.cr
-        self.sum_ecc += stats.eccentricity_nm
-        if len(self.reservoir) < RESERVOIR_SIZE:
-            self.reservoir.append(stats.mean_torque_nm)
-        elif slot < RESERVOIR_SIZE:
-            self.reservoir[slot] = stats.mean_torque_nm
+    def add_many(self, stats: Sequence[WheelStats], dice: Sequence[int]) -> None:
+        """Add windows in order, as many one-window adds would (the same sums, bit for bit). Once the
+        reservoir is full, window ``i`` replaces slot ``dice[i] % n`` if that is below `RESERVOIR_SIZE`
+        (algorithm R with a hash for the dice, so a replay draws the same slots)."""
+        n, s_mean, s_mean2, s_var = self.n, self.sum_mean, self.sum_mean2, self.sum_var
+        s_cr, s_ecc, reservoir = self.sum_cr, self.sum_ecc, self.reservoir
+        for w, die in zip(stats, dice):
+            n += 1
+            mean = w.mean_torque_nm
+            s_mean += mean
+            s_mean2 += mean**2
+            s_var += w.std_torque_nm**2
+            s_cr += w.cr
+            s_ecc += w.eccentricity_nm
+            if len(reservoir) < RESERVOIR_SIZE:
+                reservoir.append(mean)
+            else:
+                slot = die % n
+                if slot < RESERVOIR_SIZE:
+                    reservoir[slot] = mean
+        self.n, self.sum_mean, self.sum_mean2, self.sum_var = n, s_mean, s_mean2, s_var
+        self.sum_cr, self.sum_ecc = s_cr, s_ecc
 
     def aggregate(self) -> WheelAggregate:
         mean = self.sum_mean / self.n
@@ -85,18 +96,24 @@ class GroupAccumulator:
     left: WheelAccumulator = field(default_factory=WheelAccumulator)
     right: WheelAccumulator = field(default_factory=WheelAccumulator)
 
-    def add(self, obs: TerrainObservation) -> None:
-        self.count += 1
-        self.distance_m += obs.distance_m
-        self.duration_s += obs.t_end_s - obs.t_start_s
-        self.sum_cr += obs.cr
-        self.sum_cr2 += obs.cr**2
-        if obs.cutoff_hz is not None:
-            self.sum_cutoff_hz += obs.cutoff_hz
-            self.n_cutoff += 1
-        slot = zlib.crc32(f"{obs.robot_id}/{obs.seq}".encode()) % self.count
-        self.left.add(obs.left, slot)
-        self.right.add(obs.right, slot)
+    def add_many(self, observations: Sequence[TerrainObservation]) -> None:
+        """Add the group's windows of a batch, in order (the same sums as adding them one by one)."""
+        count, distance, duration = self.count, self.distance_m, self.duration_s
+        s_cr, s_cr2, s_cutoff, n_cutoff = self.sum_cr, self.sum_cr2, self.sum_cutoff_hz, self.n_cutoff
+        for obs in observations:
+            count += 1
+            distance += obs.distance_m
+            duration += obs.t_end_s - obs.t_start_s
+            s_cr += obs.cr
+            s_cr2 += obs.cr**2
+            if obs.cutoff_hz is not None:
+                s_cutoff += obs.cutoff_hz
+                n_cutoff += 1
+        self.count, self.distance_m, self.duration_s = count, distance, duration
+        self.sum_cr, self.sum_cr2, self.sum_cutoff_hz, self.n_cutoff = s_cr, s_cr2, s_cutoff, n_cutoff
+        dice = [zlib.crc32(f"{obs.robot_id}/{obs.seq}".encode()) for obs in observations]
+        self.left.add_many([obs.left for obs in observations], dice)
+        self.right.add_many([obs.right for obs in observations], dice)
 
     def to_model(self, width_mps: float = SPEED_BIN_MPS) -> RunStatsGroup:
         mean = self.sum_cr / self.count
@@ -130,16 +147,21 @@ class RunAccumulator:
     last_t_s: float = -math.inf
     labels: list[str] = field(default_factory=list)
 
-    def add(self, obs: TerrainObservation) -> None:
-        if obs.robot_id not in self.robots:
-            self.robots.append(obs.robot_id)
-        if obs.label not in self.labels:
-            self.labels.append(obs.label)
-        self.observations += 1
-        self.distance_m += obs.distance_m
-        self.duration_s += obs.t_end_s - obs.t_start_s
-        self.first_t_s = min(self.first_t_s, obs.t_start_s)
-        self.last_t_s = max(self.last_t_s, obs.t_end_s)
+    def add_many(self, observations: Sequence[TerrainObservation]) -> None:
+        """Add the run's windows of a batch (robots and labels in order of first appearance)."""
+        known = set(self.robots)
+        self.robots += [r for r in dict.fromkeys(obs.robot_id for obs in observations) if r not in known]
+        known = set(self.labels)
+        self.labels += [lb for lb in dict.fromkeys(obs.label for obs in observations) if lb not in known]
+        distance, duration = self.distance_m, self.duration_s
+        first, last = self.first_t_s, self.last_t_s
+        for obs in observations:
+            distance += obs.distance_m
+            duration += obs.t_end_s - obs.t_start_s
+            first = min(first, obs.t_start_s)
+            last = max(last, obs.t_end_s)
+        self.observations += len(observations)
+        self.distance_m, self.duration_s, self.first_t_s, self.last_t_s = distance, duration, first, last
 
     def to_model(self) -> RunSummary:
         return RunSummary(run_id=self.run_id, robots=tuple(sorted(self.robots)), observations=self.observations,

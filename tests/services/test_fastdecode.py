@@ -87,6 +87,9 @@ def _raw_payloads(doc):
     yield (text + " []").encode()
     yield b"[" + text.encode() + b"]"
     yield text.encode("utf-16")
+    for key in ("Sand", "sand!", "sand\n", "_sand", "s" * 49):  # a class name breaking the label pattern
+        yield text.replace('"probabilities": {"tar_road": 1.0}',
+                           f'"probabilities": {{"tar_road": 0.9, {json.dumps(key)}: 0.1}}', 1).encode()
 
 
 def _outcome(decode, payload):

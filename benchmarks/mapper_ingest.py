@@ -9,7 +9,11 @@ the publishers' start to the last one received (raw) or applied and visible in a
 
     python benchmarks/mapper_ingest.py [--robots 100] [--per-robot 200]
 
-The last line printed is one JSON object: ``ingest_obs_per_s``, ``raw_zenoh_obs_per_s``,
+The bare subscriber's run is short (20,000 observations take ~0.15 s) and swung from 38k to 174k
+observations/s between runs on a 2-core machine, so it runs ``--raw-repeats`` times (default 3) and
+the median is the baseline; every run's figure is printed too.
+
+The last line printed is one JSON object: ``ingest_obs_per_s``, ``raw_zenoh_obs_per_s`` (the median),
 ``ratio_vs_raw_zenoh`` (target >= 0.5), ``p99_visible_ms`` (target <= 100), ``observations_lost``
 (must be 0; the exit status is 1 otherwise) and the settings. The wait for the mapper ends as soon
 as the publishers are done and nothing moves for 5 s, so a loss is reported, not waited out.
@@ -135,6 +139,8 @@ def main() -> int:
     parser.add_argument("--per-robot", type=int, default=200)
     parser.add_argument("--latency-rate", type=float, default=10_000.0, help="obs/s during the latency phase")
     parser.add_argument("--latency-seconds", type=float, default=5.0)
+    parser.add_argument("--raw-repeats", type=int, default=3,
+                        help="bare-subscriber runs; their median is the baseline (one ~0.15 s run swings 3x)")
     parser.add_argument("--publish", nargs=5, metavar=("ENDPOINT", "ROBOTS", "PER_ROBOT", "RUN", "RELEASE"),
                         help=argparse.SUPPRESS)
     parser.add_argument("--rate", type=float, default=0.0, help=argparse.SUPPRESS)
@@ -159,16 +165,20 @@ def main() -> int:
             children.append(router)
             router.wait_tcp(port)
 
-            raw = Child("raw", _self("--raw", endpoint, str(total)), tmp / "raw.log").start()
-            children.append(raw)
-            raw.wait_log("ready")
-            pub = Child("pub-raw", _self("--publish", endpoint, str(args.robots), str(args.per_robot), "raw",
-                                         str(tmp / "release-raw")), tmp / "pub-raw.log").start()
-            raw.proc.wait(600)
-            (tmp / "release-raw").touch()
-            pub.proc.wait(60)
-            raw_result, pub_result = _json_lines(raw.log_path), _json_lines(pub.log_path)
-            raw_rate = raw_result["received"] / (raw_result["last_unix_s"] - pub_result["start_unix_s"])
+            raw_rates = []
+            for rep in range(args.raw_repeats):
+                raw = Child(f"raw{rep}", _self("--raw", endpoint, str(total)), tmp / f"raw{rep}.log").start()
+                children.append(raw)
+                raw.wait_log("ready")
+                pub = Child(f"pub-raw{rep}", _self("--publish", endpoint, str(args.robots), str(args.per_robot),
+                                                   f"raw{rep}", str(tmp / f"release-raw{rep}")),
+                            tmp / f"pub-raw{rep}.log").start()
+                raw.proc.wait(600)
+                (tmp / f"release-raw{rep}").touch()
+                pub.proc.wait(60)
+                raw_result, pub_result = _json_lines(raw.log_path), _json_lines(pub.log_path)
+                raw_rates.append(raw_result["received"] / (raw_result["last_unix_s"] - pub_result["start_unix_s"]))
+            raw_rate = float(np.median(raw_rates))
 
             mapper = Child("mapper", rollmap_command("mapper", "--connect", endpoint, "--db", str(tmp / "m.sqlite")),
                            tmp / "mapper.log").start()
@@ -220,6 +230,7 @@ def main() -> int:
     result = {
         "ingest_obs_per_s": round(ingest_rate, 1),
         "raw_zenoh_obs_per_s": round(raw_rate, 1),
+        "raw_zenoh_obs_per_s_runs": [round(r, 1) for r in raw_rates],
         "ratio_vs_raw_zenoh": round(ingest_rate / raw_rate, 3),
         "observations_lost": lost,
         "observations_missed_in_transit": missed,

@@ -6,7 +6,9 @@ observation on a slow 2-core machine, most of the worker's budget at 10k observa
 one definition, nothing here is written per message: `FastDecoder(model)` walks the pydantic
 model's fields and builds a msgspec ``Struct`` per model, with the same field names, types,
 bounds, lengths, patterns, literals, defaults and nesting, unknown fields forbidden, then runs the
-model's own ``mode="after"`` validators on the result. A model using anything this cannot mirror
+model's own ``mode="after"`` validators on the result. The patterns of string fields and dict keys
+are checked in Python against a bounded memory of strings that matched (`_Pattern`): a fleet sends
+the same few ids and labels all the time, and msgspec's per-string regex was 40 % of its time. A model using anything this cannot mirror
 (field validators, custom validators, non-strict config) is refused when the decoder is built.
 
 The decoded value is the ``Struct``, attribute for attribute the model's fields (not a pydantic

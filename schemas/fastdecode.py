@@ -155,14 +155,15 @@ class _Builder:
             if info.alias not in (None, name):
                 raise UnsupportedModel(f"{model.__name__}.{name}: an alias")
             meta = _meta(info.metadata)
-            kind = self.type_of(info.annotation)
+            key_type, key_pattern = (_without_pattern(get_args(info.annotation)[0])
+                                     if get_origin(info.annotation) is dict else (None, None))
+            if key_pattern is not None:
+                kind = dict[key_type, self.type_of(get_args(info.annotation)[1])]
+                patterns.append((name, True, _Pattern(key_pattern)))
+            else:
+                kind = self.type_of(info.annotation)
             if "pattern" in meta and info.annotation in (str, Optional[str]):
                 patterns.append((name, False, _Pattern(meta.pop("pattern"))))
-            elif get_origin(info.annotation) is dict:
-                key_type, key_pattern = _without_pattern(get_args(info.annotation)[0])
-                if key_pattern is not None:
-                    kind = dict[key_type, self.type_of(get_args(info.annotation)[1])]
-                    patterns.append((name, True, _Pattern(key_pattern)))
             if meta:
                 kind = Annotated[kind, msgspec.Meta(**meta)]
             if info.default is PydanticUndefined:

@@ -246,10 +246,16 @@ class TerrainGrid:
 
     def cell(self, ix: int, iy: int) -> CellState:
         """The cell, created empty on first touch."""
-        tile = self.tiles.setdefault(self._tile_of(ix, iy), {})
-        state = tile.get((ix, iy))
+        return self._cell_in(self._tile_of(ix, iy), (ix, iy))
+
+    def _cell_in(self, tile_key: CellIndex, key: CellIndex) -> CellState:
+        """`cell` with its tile already known (`fuse` computes a batch's tiles in numpy)."""
+        tile = self.tiles.get(tile_key)
+        if tile is None:
+            tile = self.tiles[tile_key] = {}
+        state = tile.get(key)
         if state is None:
-            state = tile[(ix, iy)] = CellState()
+            state = tile[key] = CellState()
             self.cell_count += 1
         return state
 
@@ -308,17 +314,10 @@ class TerrainGrid:
         cell_ix, cell_iy = hit_ix[first], hit_iy[first]
         changed = list(zip(cell_ix.tolist(), cell_iy.tolist()))
         tile_keys = zip((cell_ix // self.tile_size_cells).tolist(), (cell_iy // self.tile_size_cells).tolist())
-        tiles = self.tiles
         states = []
         for key, tile_key, ws, mu, dev, n, ev in zip(changed, tile_keys, w_sum.tolist(), mean.tolist(), m2.tolist(),
                                                      count.tolist(), evidence.reshape(n_cells, n_labels).tolist()):
-            tile = tiles.get(tile_key)
-            if tile is None:
-                tile = tiles[tile_key] = {}
-            state = tile.get(key)
-            if state is None:
-                state = tile[key] = CellState()
-                self.cell_count += 1
+            state = self._cell_in(tile_key, key)
             state.merge(ws, mu, dev, n, now_unix_s)
             evidence_of = state.evidence
             for j, value in enumerate(ev):

@@ -52,7 +52,6 @@ def check_plausible(obs: TerrainObservation) -> None:
     if obs.distance_m > reach_m:
         raise WireError("implausible", f"distance {obs.distance_m:.3g} m in {duration_s:.3g} s: more than "
                         f"{reach_m:.3g} m at {MAX_SPEED_MPS:g} m/s", "distance_m")
-    if not (MIN_CR <= obs.cr <= MAX_CR and MIN_CR <= obs.left.cr <= MAX_CR and MIN_CR <= obs.right.cr <= MAX_CR):
-        for name, cr in (("cr", obs.cr), ("left.cr", obs.left.cr), ("right.cr", obs.right.cr)):
-            if not MIN_CR <= cr <= MAX_CR:
-                raise WireError("implausible", f"{name} {cr:g} is outside [{MIN_CR:g}, {MAX_CR:g}]", name)
+    for name, cr in (("cr", obs.cr), ("left.cr", obs.left.cr), ("right.cr", obs.right.cr)):
+        if not MIN_CR <= cr <= MAX_CR:
+            raise WireError("implausible", f"{name} {cr:g} is outside [{MIN_CR:g}, {MAX_CR:g}]", name)

@@ -25,13 +25,6 @@ def mapper_child(tmp: Path, endpoint: str, db: Path, *, prefix: list[str] | None
                  tmp / f"{name}.log")
 
 
-def api_child(tmp: Path, endpoint: str) -> tuple[Child, str]:
-    port = free_tcp_port()
-    child = Child("api", rollmap_command("api", "--connect", endpoint, "--host", "127.0.0.1", "--port", str(port)),
-                  tmp / "api.log")
-    return child, f"http://127.0.0.1:{port}"
-
-
 def start_router(children: list[Child], tmp: Path, port: int) -> tuple[Child, str]:
     """A router on 127.0.0.1:``port``, started and listening, and its endpoint."""
     router = router_child(tmp, port).start()
@@ -50,7 +43,10 @@ def start_mapper(children: list[Child], tmp: Path, endpoint: str, db: Path) -> C
 
 def start_api(children: list[Child], tmp: Path, endpoint: str) -> tuple[Child, str]:
     """An API on ``endpoint``, started and answering, and its base URL."""
-    api, url = api_child(tmp, endpoint)
+    port = free_tcp_port()
+    api = Child("api", rollmap_command("api", "--connect", endpoint, "--host", "127.0.0.1", "--port", str(port)),
+                tmp / "api.log")
+    url = f"http://127.0.0.1:{port}"
     children.append(api.start())
     api.wait_http_ok(f"{url}/healthz")
     return api, url

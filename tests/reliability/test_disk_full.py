@@ -17,7 +17,7 @@ from services.mapper.client import query_json
 from services.mapper.synthetic import seeded_drive
 from services.zenoh_config import client_config
 
-from stack import mapper_child, robot_child, robot_result, router_child
+from stack import robot_child, robot_result, start_mapper, start_router
 from mapcompare import assert_same_map, reference_cells, stored_cells, stored_progress
 
 
@@ -47,14 +47,9 @@ def _fill(disk) -> None:
 
 
 def test_disk_full_stops_acks_keeps_stored_and_recovers(service_children, tmp_path, free_port, small_disk):
-    endpoint = f"tcp/127.0.0.1:{free_port}"
-    router = router_child(tmp_path, free_port).start()
-    service_children.append(router)
-    router.wait_tcp(free_port)
+    _, endpoint = start_router(service_children, tmp_path, free_port)
     db = small_disk / "map.sqlite"
-    mapper = mapper_child(tmp_path, endpoint, db).start()
-    service_children.append(mapper)
-    mapper.wait_log("mapper ready")
+    mapper = start_mapper(service_children, tmp_path, endpoint, db)
     count = 400
     robot = robot_child(tmp_path, endpoint, "df", count, 40.0, seed=5).start()
     service_children.append(robot)

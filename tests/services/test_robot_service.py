@@ -14,7 +14,7 @@ from schemas.robot import Pose, RobotStatus, TerrainObservation, TorqueBatch
 from services.estimator.fleet_missions import lawnmower_mission
 from services.estimator.profile import load_profile
 from services.estimator.service import RobotConfig, RobotRun, sim_chunks
-from services.estimator.twin import Twin, load_terrains, straight_mission
+from services.estimator.twin import Twin, straight_mission
 
 TAR_ROAD_CR = 0.020  # terrains.toml
 START = (3.0, -2.0, math.pi / 2)

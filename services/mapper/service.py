@@ -11,7 +11,13 @@
   transaction, and only then makes it visible to queries. What committed batches changed goes out
   at most every `PUBLISH_INTERVAL_S` as one `MapUpdate` (split only past ``MAX_UPDATE_CELLS``) and
   one acknowledgement per robot and run.
-- Queryables answer from memory under the same lock, so a query sees whole batches only.
+- The worker answers the queryables itself, from memory, between batches: queries wait in Zenoh
+  FIFOs (`QUERY_INBOX`) until the batch in hand is committed, so a query sees committed batches
+  only, and no lock or GIL is fought over per query. With a Python callback per query instead,
+  each query's thread had to win the GIL from the busy worker (up to the 5 ms switch interval, more
+  than once per query) and then wait on the lock for the rest of the batch: at 10k observations/s
+  on a slow 2-core machine one query took 20-40 ms, and the ingest benchmark's publish-to-visible
+  latency was 33-60 ms median, 134-284 ms p99; answered by the worker, 17-35 ms and 72-136 ms.
 - With each map update the mapper acknowledges, per robot and run, the seq up to which everything
   is stored (`ObservationAck` on ``rollmap/map/ack/{robot_id}``), and repeats that every
   `ACK_REPEAT_S` for live robots, so an outbox that was cut off learns where to resume.
@@ -38,6 +44,7 @@ import signal
 import sqlite3
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import zenoh
@@ -76,8 +83,11 @@ HISTORY_MAX_SAMPLES = 1000
 """Samples per robot asked from the robots' caches when the mapper (re)starts."""
 INBOX_SAMPLES = 16384
 """Observation samples Zenoh holds for the worker (~20 MB at most; full: Zenoh waits, nothing is lost)."""
+QUERY_INBOX = 1024
+"""Queries held per queryable until the worker answers them (full: Zenoh waits)."""
 IDLE_POLL_S = 0.002
-"""How long the worker sleeps when the inbox is empty (bounds the latency it adds when idle)."""
+"""How long the worker sleeps when the inbox is empty (bounds the latency it adds to observations
+and queries when idle)."""
 PUBLISH_INTERVAL_S = 0.05
 """Map updates and acknowledgements go out at most this often, for every batch committed since.
 Per batch they cost ~35 us per observation at the small batches a steady load forms (one
@@ -149,6 +159,8 @@ class MapperService:
         self._drift = drift
         self._declared: list = []
         self._observations = None
+        self._queryables: list[tuple[zenoh.Queryable, Callable[[zenoh.Query], None]]] = []
+        """(queryable, answer) pairs; only the worker reads or undeclares them."""
         self._stopping = threading.Event()
         self._worker = threading.Thread(target=self._run_worker, name="mapper-worker", daemon=True)
         self._updates: zenoh.Publisher | None = None
@@ -167,7 +179,6 @@ class MapperService:
             recovery=zenoh.ext.RecoveryConfig(heartbeat=True),
         )
         self._declared.append(self._observations.sample_miss_listener(self._on_miss))
-        self._worker.start()
         self._declared.append(s.liveliness().declare_subscriber(keys.ALIVE_WILDCARD, self._on_alive, history=True))
         handlers = {
             keys.Q_META: lambda q: self.state.meta(),
@@ -177,9 +188,12 @@ class MapperService:
             keys.Q_RUN_WILDCARD: self._q_run,
             keys.Q_STATS: lambda q: self.fleet_stats(),
         }
-        for key, handler in handlers.items():
-            self._declared.append(s.declare_queryable(key, self._query_handler(handler), complete=True))
-        self._declared.append(s.declare_queryable(keys.Q_METRICS, self._q_metrics, complete=True))
+        answers = {key: self._query_handler(handler) for key, handler in handlers.items()}
+        answers[keys.Q_METRICS] = self._q_metrics
+        for key, answer in answers.items():
+            queryable = s.declare_queryable(key, zenoh.handlers.FifoChannel(QUERY_INBOX), complete=True)
+            self._queryables.append((queryable, answer))
+        self._worker.start()
         log.info("mapper ready: %d cells, %d observations applied, db %s",
                  self.state.grid.cell_count, self.state.observations_applied, self.settings.db_path)
         return self
@@ -233,9 +247,9 @@ class MapperService:
             return None
 
     def _run_worker(self) -> None:
-        """Apply batches until `close`, then what is still queued; acknowledge again every
-        `ACK_REPEAT_S`. Only this thread touches the subscriber: it cannot be undeclared while
-        another thread reads it."""
+        """Apply batches until `close`, then what is still queued; answer the queries waiting after
+        each batch and when idle; acknowledge again every `ACK_REPEAT_S`. Only this thread touches
+        the subscriber and the queryables: they cannot be undeclared while another thread reads them."""
         inbox = self._observations
         next_repeat = time.monotonic() + ACK_REPEAT_S
         gc.disable()
@@ -251,6 +265,7 @@ class MapperService:
                 if items:
                     self.apply_items(items)
                     settle_heap()
+                self._answer_queries()
                 if self._unpublished.applied and (stopping or time.monotonic() >= self._next_publish):
                     self._publish_committed()
                 if time.monotonic() >= next_repeat:
@@ -264,6 +279,8 @@ class MapperService:
         finally:
             gc.enable()
             inbox.undeclare()
+            for queryable, _ in self._queryables:
+                queryable.undeclare()
 
     def apply_items(self, items: list[tuple[str, bytes]]) -> BatchResult:
         """Validate, fuse and commit one batch of ``(key, payload)`` samples; its update and
@@ -342,6 +359,11 @@ class MapperService:
         self._publish_acks(acks)
 
     # ---- queries -------------------------------------------------------------------------------
+
+    def _answer_queries(self) -> None:
+        for queryable, answer in self._queryables:
+            while (query := queryable.try_recv()) is not None:
+                answer(query)
 
     def _query_handler(self, handler):
         def on_query(query: zenoh.Query) -> None:

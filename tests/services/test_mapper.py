@@ -162,3 +162,46 @@ def test_sigkill_mid_run_loses_nothing_and_counts_nothing_twice(zenoh_router, se
     assert con.execute("SELECT SUM(count) FROM cells").fetchone()[0] == total * cells_per_obs
     assert sorted(con.execute("SELECT robot_id, last_seq, observations FROM progress")) == [
         (r, per_robot - 1, per_robot) for r in robots]
+
+
+def test_queries_during_ingest_see_whole_batches(zenoh_router, mapper_service):
+    """The worker answers queries between batches: while 12,000 observations stream in, replies keep
+    coming (some mid-ingest), and each one is a committed state. Every observation is one point in
+    a cell of its own, so in every map reply the cell count equals the observations applied; in
+    every stats reply the robots' counts sum to the total; the total never goes back."""
+    robots, per_robot = 20, 600
+    total = robots * per_robot
+    with zenoh.open(client_config(zenoh_router)) as session:
+        _wait_applied(session, 0)
+        pubs = {f"q{i}": observation_publisher(session, f"q{i}") for i in range(robots)}
+        # cell (seq, 2 i) of 0.25 m for observation seq of robot i
+        bodies = {r: [synthetic_observation(r, "load", seq, [(seq * 0.25 + 0.1, i * 0.5 + 0.1)], label="tar_road",
+                                            cr=0.02).to_json_bytes() for seq in range(per_robot)]
+                  for i, r in enumerate(pubs)}
+        time.sleep(1.0)
+
+        def publish() -> None:
+            for seq in range(per_robot):
+                for r, pub in pubs.items():
+                    pub.put(bodies[r][seq])
+
+        publisher = threading.Thread(target=publish)
+        publisher.start()
+        stats_replies, meta_replies = [], []
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline:
+            ok_stats, stats = query_json(session, keys.Q_STATS)
+            ok_meta, meta = query_json(session, keys.Q_META)
+            assert ok_stats and ok_meta, (stats, meta)
+            stats_replies.append(stats)
+            meta_replies.append(meta)
+            if meta["observations_applied"] >= total:
+                break
+        publisher.join()
+    applied = [m["observations_applied"] for m in meta_replies]
+    assert applied[-1] == total
+    assert applied == sorted(applied)
+    assert sum(0 < a < total for a in applied) >= 2, applied
+    assert [m["cell_count"] for m in meta_replies] == applied
+    for stats in stats_replies:
+        assert sum(r["observations"] for r in stats["robots"]) == stats["observations_applied"]

@@ -361,9 +361,14 @@ class MapperService:
     # ---- queries -------------------------------------------------------------------------------
 
     def _answer_queries(self) -> None:
+        """Every query waiting; one whose reply cannot be sent is logged, never the worker's end."""
         for queryable, answer in self._queryables:
             while (query := queryable.try_recv()) is not None:
-                answer(query)
+                selector = str(query.selector)
+                try:
+                    answer(query)
+                except Exception:
+                    log.exception("could not answer query %s", selector)
 
     def _query_handler(self, handler):
         def on_query(query: zenoh.Query) -> None:

@@ -141,7 +141,9 @@ class MapperService:
         self.store = MapStore(settings.db_path)
         drift = DriftSettings(reference_distance_m=settings.drift_reference_m, max_distance_m=settings.drift_max_m)
         self.state: MapState = self.store.load(settings.resolution_m, drift, tile_size_cells=settings.tile_size_cells)
-        self.lock = threading.Lock()
+        self._alive_lock = threading.Lock()
+        """Guards `alive`, which the liveliness callback thread changes. The map needs no lock: only
+        the worker thread reads or changes it, queries included."""
         self.pending = 0
         """Samples taken from the inbox and not yet applied (the batch in hand)."""
         self.alive: set[str] = set()
@@ -224,7 +226,7 @@ class MapperService:
             robot_id, _ = keys.parse_robot_key(str(sample.key_expr))
         except keys.KeyExprError:
             return
-        with self.lock:
+        with self._alive_lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self.alive.add(robot_id)
             else:
@@ -289,19 +291,17 @@ class MapperService:
         self.pending = len(items)
         self.queue_depth.set(self.pending)
         observations = [obs for obs in (self.decode(k, p) for k, p in items) if obs is not None]
-        with self.lock:
-            now = time.time()
-            result = self.state.apply_batch(observations, now)
-            try:
-                self.store.commit(self.state, result)
-            except sqlite3.Error as exc:
-                self._commit_failed(exc, result)
-                self.pending = 0
-                self.queue_depth.set(0)
-                return BatchResult()
-            if self.store_error is not None:
-                log.error("map database %s writable again; acknowledging resumes", self.settings.db_path)
-                self.store_error = None
+        result = self.state.apply_batch(observations, time.time())
+        try:
+            self.store.commit(self.state, result)
+        except sqlite3.Error as exc:
+            self._commit_failed(exc, result)
+            self.pending = 0
+            self.queue_depth.set(0)
+            return BatchResult()
+        if self.store_error is not None:
+            log.error("map database %s writable again; acknowledging resumes", self.settings.db_path)
+            self.store_error = None
         self.pending = 0
         self.queue_depth.set(0)
         self._unpublished.merge(result)
@@ -315,7 +315,7 @@ class MapperService:
 
     def _publish_committed(self) -> None:
         """One map update and one acknowledgement per robot and run for every batch committed since
-        the last call. Only this thread changes the map, so it is read here without the lock."""
+        the last call."""
         committed, self._unpublished = self._unpublished, BatchResult()
         for message in self.state.update_payloads(committed, time.time()):
             self._updates.put(message)
@@ -349,14 +349,17 @@ class MapperService:
 
     def _repeat_acks(self) -> None:
         """Acknowledge again the recent runs of live robots (what they missed while cut off)."""
+        if self.store_error is not None:
+            return
         horizon = time.time() - ACK_REPEAT_WINDOW_S
-        with self.lock:
-            if self.store_error is not None:
-                return
-            recent = [k for k, p in self.state.progress.items()
-                      if k[0] in self.alive and (p.last_applied_unix_s or 0.0) >= horizon]
-            acks = self._ack_messages(recent)
-        self._publish_acks(acks)
+        alive = self._alive_now()
+        recent = [k for k, p in self.state.progress.items()
+                  if k[0] in alive and (p.last_applied_unix_s or 0.0) >= horizon]
+        self._publish_acks(self._ack_messages(recent))
+
+    def _alive_now(self) -> set[str]:
+        with self._alive_lock:
+            return set(self.alive)
 
     # ---- queries -------------------------------------------------------------------------------
 
@@ -374,9 +377,7 @@ class MapperService:
         def on_query(query: zenoh.Query) -> None:
             with query:
                 try:
-                    with self.lock:
-                        body = handler(query).to_json_bytes()
-                    query.reply(query.key_expr, body)
+                    query.reply(query.key_expr, handler(query).to_json_bytes())
                 except QueryError as exc:
                     query.reply_err(ErrorReply(error=str(exc), field=exc.field).to_json_bytes())
                 except Exception as exc:  # a bad query must never take the mapper down
@@ -414,6 +415,7 @@ class MapperService:
         return self.state.run_stats(run_id)
 
     def fleet_stats(self) -> FleetStats:
+        alive = self._alive_now()
         per_robot: dict[str, dict] = {}
         for (robot, run), prog in sorted(self.state.progress.items()):
             entry = per_robot.setdefault(robot, {"observations": 0, "last_seq": {}, "missing": {}, "last": None})
@@ -424,10 +426,10 @@ class MapperService:
                 entry["missing"][run] = prog.missing
             if prog.last_applied_unix_s is not None:
                 entry["last"] = max(entry["last"] or 0.0, prog.last_applied_unix_s)
-        for robot in self.alive:
+        for robot in alive:
             per_robot.setdefault(robot, {"observations": 0, "last_seq": {}, "missing": {}, "last": None})
         robots = tuple(
-            RobotIngest(robot_id=r, alive=r in self.alive, observations=e["observations"], last_seq=e["last_seq"],
+            RobotIngest(robot_id=r, alive=r in alive, observations=e["observations"], last_seq=e["last_seq"],
                         missing=e["missing"], last_applied_unix_s=e["last"])
             for r, e in sorted(per_robot.items())
         )

@@ -20,7 +20,10 @@ the slowest one (5 s gave 70-150 probes, and p99s from 65 to 245 ms in consecuti
 The last line printed is one JSON object: ``ingest_obs_per_s``, ``raw_zenoh_obs_per_s`` (the median),
 ``ratio_vs_raw_zenoh`` (target >= 0.5), ``p99_visible_ms`` (target <= 100), ``observations_lost``
 (must be 0; the exit status is 1 otherwise), ``cpu_steal_pct_raw``/``_ingest``/``_latency`` (the CPU
-the hypervisor took during each phase, `cpu_steal`) and the settings. The wait for the mapper ends as soon
+the hypervisor took during each phase, `cpu_steal`), ``ingest_``/``latency_mean_batch_obs`` and
+``_worker_us_per_obs`` (the mapper's batches in each phase, from its metrics: a batch has a fixed
+cost, so small batches cost more per observation; the time is wall time, waits for a core included)
+and the settings. The wait for the mapper ends as soon
 as the publishers are done and nothing moves for 5 s, so a loss is reported, not waited out.
 Publisher processes keep their sessions (and so their caches) open until the run releases them,
 as robots do: closing a session drops what its transmit queue still holds, which under
@@ -47,6 +50,7 @@ from rollmap.supervisor import Child, free_tcp_port, rollmap_command  # noqa: E4
 from schemas import keys  # noqa: E402
 from services.mapper.client import observation_publisher, query_json  # noqa: E402
 from services.mapper.synthetic import synthetic_observation  # noqa: E402
+from services.metrics import parse_text  # noqa: E402
 from services.zenoh_config import client_config  # noqa: E402
 
 
@@ -119,6 +123,24 @@ def _json_lines(path: Path) -> dict:
 
 def _published(publisher: Child) -> bool:
     return "end_unix_s" in _json_lines(publisher.log_path) or not publisher.running
+
+
+def worker_totals(session: zenoh.Session) -> tuple[float, float, float]:
+    """``(batches, samples, seconds)`` the mapper's worker has applied so far, from its metrics."""
+    for reply in session.get(keys.Q_METRICS, timeout=5.0):
+        if reply.ok is None:
+            break
+        m = parse_text(reply.ok.payload.to_bytes().decode())
+        names = ("batch_observations_count", "batch_observations_sum", "batch_seconds_sum")
+        return tuple(m.get(f"rollmap_mapper_{name}", 0.0) for name in names)  # no series before a batch
+    raise RuntimeError("mapper metrics query failed")
+
+
+def batch_figures(before: tuple[float, float, float], after: tuple[float, float, float]) -> dict:
+    """Mean samples per batch and batch wall time per sample (us) between two `worker_totals`."""
+    batches, samples, seconds = (b - a for a, b in zip(before, after))
+    return {"mean_batch_obs": round(samples / batches, 1) if batches else 0.0,
+            "worker_us_per_obs": round(seconds / samples * 1e6, 1) if samples else 0.0}
 
 
 def wait_applied(session: zenoh.Session, n: int, publisher: Child, stall_s: float = 5.0) -> tuple[int, float]:
@@ -194,7 +216,7 @@ def main() -> int:
             children.append(mapper)
             mapper.wait_log("mapper ready")
             with zenoh.open(client_config(endpoint)) as session:
-                ingest_steal = StealMeter()
+                ingest_steal, totals_before = StealMeter(), worker_totals(session)
                 pub = Child("pub-map", _self("--publish", endpoint, str(args.robots), str(args.per_robot), "ingest",
                                              str(tmp / "release-map")), tmp / "pub-map.log").start()
                 applied, done_unix_s = wait_applied(session, total, pub)
@@ -202,6 +224,7 @@ def main() -> int:
                 pub.proc.wait(60)
                 ingest_rate = applied / (done_unix_s - _json_lines(pub.log_path)["start_unix_s"])
                 steal["ingest"] = ingest_steal.percent()
+                batches = {"ingest": batch_figures(totals_before, worker_totals(session))}
 
                 # latency: paced background load + a probe robot whose windows we time until visible
                 per_robot = int(args.latency_rate * args.latency_seconds / args.robots)
@@ -211,7 +234,7 @@ def main() -> int:
                 while "start_unix_s" not in _json_lines(load.log_path):
                     time.sleep(0.05)
                 probe = observation_publisher(session, "probe")
-                latency_steal = StealMeter()
+                latency_steal, totals_before = StealMeter(), worker_totals(session)
                 latencies = []
                 seq = 0
                 while not _published(load) and seq < 400:
@@ -229,6 +252,7 @@ def main() -> int:
                     seq += 1
                     time.sleep(0.01)
                 steal["latency"] = latency_steal.percent()
+                batches["latency"] = batch_figures(totals_before, worker_totals(session))
                 (tmp / "release-load").touch()
                 load.proc.wait(120)
                 load_info = _json_lines(load.log_path)
@@ -252,6 +276,7 @@ def main() -> int:
         "latency_probes": len(latencies),
         "latency_load_obs_per_s": round(load_rate, 1),
         **{f"cpu_steal_pct_{phase}": pct for phase, pct in steal.items()},
+        **{f"{phase}_{name}": value for phase, figures in batches.items() for name, value in figures.items()},
         "robots": args.robots,
         "observations": total,
     }

@@ -178,6 +178,18 @@ class Registry:
         return "\n".join(lines) + "\n"
 
 
+def parse_text(text: str) -> dict[str, float]:
+    """``{series: value}`` of Prometheus text such as `Registry.render` writes, where a series is the
+    metric name with its labels as written (``rollmap_mapper_rejected_total{reason="bad_json"}``);
+    comment lines are skipped. For tests and benchmarks that read a service's figures back."""
+    values: dict[str, float] = {}
+    for line in text.splitlines():
+        if line and not line.startswith("#"):
+            series, value = line.rsplit(" ", 1)
+            values[series] = float(value)
+    return values
+
+
 REGISTRY = Registry()
 """The process-wide registry services register into."""
 

@@ -95,6 +95,12 @@ Per batch they cost ~35 us per observation at the small batches a steady load fo
 `ObservationAck` per robot in the batch, one update message), which left a worker on a slow 2-core
 machine short of 10k observations/s; queries see a batch as soon as it is committed regardless."""
 
+BATCH_SIZE_BUCKETS = (1, 10, 30, 100, 300, 1000, 2000)
+"""Buckets of ``rollmap_mapper_batch_observations``. A batch has a fixed cost besides its cost per
+observation (numpy calls in the fusion, the SQLite transaction): validate, fuse, commit, update and
+GC timed in one process on a 2-vCPU Intel Xeon took ~110 us per observation in batches of 10, ~45
+in batches of 100 and ~26 in batches of 1000. The histogram tells which regime a mapper is in."""
+
 
 @dataclass(frozen=True)
 class MapperSettings:
@@ -154,6 +160,9 @@ class MapperService:
         self.applied = registry.counter("rollmap_mapper_applied_total", "Observations applied to the map")
         self.queue_depth = registry.gauge("rollmap_mapper_queue_depth", "Observations taken in, not yet applied")
         self.batch_seconds = registry.histogram("rollmap_mapper_batch_seconds", "Validate+fuse+commit time per batch")
+        self.batch_observations = registry.histogram(
+            "rollmap_mapper_batch_observations", "Samples per applied batch (small batches cost more per observation)",
+            buckets=BATCH_SIZE_BUCKETS)
         self.missed = registry.counter("rollmap_mapper_observations_missed_total",
                                        "Observation samples Zenoh reported lost in transit")
         self.store_failures = registry.counter("rollmap_mapper_store_failures_total",
@@ -312,6 +321,7 @@ class MapperService:
             self.rejected.inc(result.discarded, reason="drift_exceeded")
         self.applied.inc(len(result.applied))
         self.batch_seconds.observe(time.perf_counter() - t0)
+        self.batch_observations.observe(len(items))
         return result
 
     def _publish_committed(self) -> None:

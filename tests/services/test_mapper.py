@@ -18,6 +18,7 @@ from services.estimator.outbox import Outbox, OutboxPublisher
 from services.mapper.client import observation_publisher, query_json
 from services.mapper.grid import rasterise_polyline
 from services.mapper.synthetic import synthetic_observation
+from services.metrics import parse_text
 from services.zenoh_config import client_config
 
 
@@ -69,6 +70,12 @@ def test_mapper_fuses_answers_queries_and_counts_rejects(zenoh_router, mapper_se
         assert stats["rejected"] == {"bad_json": 1, "schema": 1, "robot_mismatch": 1, "drift_exceeded": 1,
                                      "duplicate": 1}
         assert {r["robot_id"]: r["last_seq"] for r in stats["robots"]} == {"r1": {"run-a": 3}, "r2": {"run-b": 1}}
+        for reply in session.get(keys.Q_METRICS, timeout=5.0):
+            metrics = parse_text(reply.ok.payload.to_bytes().decode())
+        # every sample taken in went through a batch: the 6 applied (the drift-discarded one among
+        # them) and the 4 refused
+        assert metrics["rollmap_mapper_batch_observations_sum"] == 10
+        assert metrics["rollmap_mapper_batch_observations_count"] == metrics["rollmap_mapper_batch_seconds_count"] >= 1
 
         ok, cells = query_json(session, f"{keys.Q_CELLS}?bbox=0,0,1,0.2")
         assert ok and cells["total"] == len(rasterise_polyline([(0.0, 0.1), (1.0, 0.1)], 0.25)) == 5

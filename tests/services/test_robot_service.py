@@ -15,6 +15,7 @@ from services.estimator.fleet_missions import lawnmower_mission
 from services.estimator.profile import load_profile
 from services.estimator.service import RobotConfig, RobotRun, sim_chunks
 from services.estimator.twin import Twin, straight_mission
+from services.metrics import parse_text
 
 TAR_ROAD_CR = 0.020  # terrains.toml
 START = (3.0, -2.0, math.pi / 2)
@@ -110,10 +111,8 @@ def _scrape(port: int) -> dict[str, float]:
     except httpx.HTTPError:
         return collections.defaultdict(float)
     values: dict[str, float] = collections.defaultdict(float)
-    for line in text.splitlines():
-        if line and not line.startswith("#"):
-            series, value = line.rsplit(" ", 1)
-            values[series.split("{", 1)[0]] += float(value)
+    for series, value in parse_text(text).items():
+        values[series.split("{", 1)[0]] += value
     return values
 
 

@@ -6,13 +6,12 @@ import httpx
 import zenoh
 
 from rollmap.supervisor import Child, free_tcp_port, rollmap_command, wait_until
+from services.metrics import parse_text
 from services.zenoh_config import client_config
 
 
 def _series(port: int) -> dict[str, float]:
-    text = httpx.get(f"http://127.0.0.1:{port}/metrics", timeout=2.0).text
-    return {line.rsplit(" ", 1)[0]: float(line.rsplit(" ", 1)[1])
-            for line in text.splitlines() if line and not line.startswith("#")}
+    return parse_text(httpx.get(f"http://127.0.0.1:{port}/metrics", timeout=2.0).text)
 
 
 def test_router_metrics_count_its_client_sessions(service_children, tmp_path):

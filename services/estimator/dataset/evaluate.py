@@ -15,7 +15,10 @@ CPU); HistGradientBoosting (90.6 %, six times the CPU) and soft votes of it with
 training partitions, class-weighted (89.6 %: fully grown trees have pure leaves, so weights do
 not rebalance them); left-right mirrored training windows; run identity as the training target;
 further window features (spectra of current and speed, left-right differences, derivative
-statistics, current per speed, the samples in time order; the last lowers grouped to 66.7 %).
+statistics, current per speed, the samples in time order; the last lowers grouped to 66.7 %);
+random convolution kernels over the window's current, speed, yaw rate and rolling torque
+(ROCKET-style, 300 kernels, their proportion of positive values and maximum: 69.4 % alone with a
+ridge classifier, 89.3 % added to these features).
 
 Two levels of sample are scored in every fold. *Per window*: each 1.7 s window is one test
 sample, as in the authors' code (``augment_data`` windows the test partitions too and the CNN

@@ -48,6 +48,7 @@ import zenoh  # noqa: E402
 from cpu_steal import StealMeter  # noqa: E402  (this folder)
 from rollmap.supervisor import Child, free_tcp_port, rollmap_command  # noqa: E402
 from schemas import keys  # noqa: E402
+from services.api.mapper_client import MapperClient  # noqa: E402
 from services.mapper.client import observation_publisher, query_json  # noqa: E402
 from services.mapper.synthetic import synthetic_observation  # noqa: E402
 from services.metrics import parse_text  # noqa: E402
@@ -127,13 +128,9 @@ def _published(publisher: Child) -> bool:
 
 def worker_totals(session: zenoh.Session) -> tuple[float, float, float]:
     """``(batches, samples, seconds)`` the mapper's worker has applied so far, from its metrics."""
-    for reply in session.get(keys.Q_METRICS, timeout=5.0):
-        if reply.ok is None:
-            break
-        m = parse_text(reply.ok.payload.to_bytes().decode())
-        names = ("batch_observations_count", "batch_observations_sum", "batch_seconds_sum")
-        return tuple(m.get(f"rollmap_mapper_{name}", 0.0) for name in names)  # no series before a batch
-    raise RuntimeError("mapper metrics query failed")
+    m = parse_text(MapperClient(session, timeout_s=5.0).query_raw(keys.Q_METRICS).decode())
+    names = ("batch_observations_count", "batch_observations_sum", "batch_seconds_sum")
+    return tuple(m.get(f"rollmap_mapper_{name}", 0.0) for name in names)  # no series before a batch
 
 
 def batch_figures(before: tuple[float, float, float], after: tuple[float, float, float]) -> dict:

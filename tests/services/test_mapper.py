@@ -14,6 +14,7 @@ import zenoh
 
 from rollmap.supervisor import Child, rollmap_command
 from schemas import keys
+from services.api.mapper_client import MapperClient
 from services.estimator.outbox import Outbox, OutboxPublisher
 from services.mapper.client import observation_publisher, query_json
 from services.mapper.grid import rasterise_polyline
@@ -70,8 +71,7 @@ def test_mapper_fuses_answers_queries_and_counts_rejects(zenoh_router, mapper_se
         assert stats["rejected"] == {"bad_json": 1, "schema": 1, "robot_mismatch": 1, "drift_exceeded": 1,
                                      "duplicate": 1}
         assert {r["robot_id"]: r["last_seq"] for r in stats["robots"]} == {"r1": {"run-a": 3}, "r2": {"run-b": 1}}
-        for reply in session.get(keys.Q_METRICS, timeout=5.0):
-            metrics = parse_text(reply.ok.payload.to_bytes().decode())
+        metrics = parse_text(MapperClient(session, timeout_s=5.0).query_raw(keys.Q_METRICS).decode())
         # every sample taken in went through a batch: the 6 applied (the drift-discarded one among
         # them) and the 4 refused
         assert metrics["rollmap_mapper_batch_observations_sum"] == 10

@@ -5,6 +5,7 @@ space is back."""
 
 from __future__ import annotations
 
+import errno
 import os
 import subprocess
 import time
@@ -37,13 +38,15 @@ def small_disk(tmp_path):
 
 
 def _fill(disk) -> None:
-    with open(disk / "filler", "wb") as f:
+    """Write zeros until the tmpfs says ENOSPC. Unbuffered, so a short last write leaves nothing
+    behind in a buffer for close() to flush (that flush would raise ENOSPC out of the with block)."""
+    with open(disk / "filler", "wb", buffering=0) as f:
         try:
             while True:
                 f.write(b"\0" * 65536)
-                f.flush()
-        except OSError:
-            pass
+        except OSError as error:
+            if error.errno != errno.ENOSPC:
+                raise
 
 
 def test_disk_full_stops_acks_keeps_stored_and_recovers(service_children, tmp_path, free_port, small_disk):

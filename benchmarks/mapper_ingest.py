@@ -25,7 +25,7 @@ the hypervisor took during each phase, `cpu_steal`), ``ingest_``/``latency_mean_
 cost, so small batches cost more per observation; the time is wall time, waits for a core included)
 and the settings. The wait for the mapper ends as soon
 as the publishers are done and nothing moves for 5 s, so a loss is reported, not waited out.
-Publisher processes keep their sessions (and so their caches) open until the run releases them,
+Publisher processes keep their sessions open until the run releases them,
 as robots do: closing a session drops what its transmit queue still holds, which under
 back-pressure would be counted as the mapper's loss.
 """
@@ -65,8 +65,8 @@ def payloads(robot: str, run_id: str, n: int) -> list[bytes]:
 
 
 def publish(endpoint: str, robots: int, per_robot: int, run_id: str, rate_obs_s: float, release: Path) -> None:
-    """One session per robot, each with the robots' advanced publisher (`observation_publisher`:
-    BLOCK, sequence numbers, cache); round-robin puts; paced when ``rate_obs_s`` > 0. The raw
+    """One session per robot, each with the robots' publisher (`observation_publisher`: reliable,
+    BLOCK); round-robin puts; paced when ``rate_obs_s`` > 0. The raw
     baseline receives these same publishers' samples, so the ratio measures the mapper alone."""
     names = [f"b{i}" for i in range(robots)]
     data = {r: payloads(r, run_id, per_robot) for r in names}
@@ -255,8 +255,6 @@ def main() -> int:
                 load_info = _json_lines(load.log_path)
                 load_rate = per_robot * args.robots / (load_info["end_unix_s"] - load_info["start_unix_s"])
                 lost = total - applied
-                ok, stats = query_json(session, keys.Q_STATS)
-                missed = stats["observations_missed"]
                 probe.undeclare()
         finally:
             for child in reversed(children):
@@ -267,7 +265,6 @@ def main() -> int:
         "raw_zenoh_obs_per_s_runs": [round(r, 1) for r in raw_rates],
         "ratio_vs_raw_zenoh": round(ingest_rate / raw_rate, 3),
         "observations_lost": lost,
-        "observations_missed_in_transit": missed,
         "p99_visible_ms": round(float(np.percentile(latencies, 99)), 2),
         "median_visible_ms": round(float(np.median(latencies)), 2),
         "latency_probes": len(latencies),

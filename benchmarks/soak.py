@@ -4,7 +4,7 @@ Every service is its own process on 127.0.0.1 (`rollmap router`, `rollmap mapper
 secured as in production unless ``--insecure``: `write_fleet_secrets` makes one credential per robot,
 the router enforces authentication and the access-control rules, the API's write token is set.
 A publisher process (this script with ``--publish``) holds one Zenoh session per robot, each with
-its liveliness token, its advanced observation publisher (`observation_publisher`) and a pose
+its liveliness token, its observation publisher (`observation_publisher`) and a pose
 publisher, and sends ``--rate`` observations and poses per second per robot. Robots drive a bounded
 10 m loop each, so after the first lap the map stops growing: memory that still grows is a leak,
 not data. Meanwhile this process reads the API (stats, cells, robots) about 5 times a second.
@@ -97,7 +97,7 @@ def publish(endpoint: str, robots: int, rate: float, duration_s: float, secrets_
                 time.sleep(delay)
         elapsed = time.monotonic() - t0
         print(json.dumps({"sent": sent, "publish_s": elapsed}), flush=True)
-        time.sleep(5.0)  # let the mapper fetch anything it missed from the caches before they go
+        time.sleep(5.0)  # let the mapper apply what is still in transit before the sessions close
     finally:
         for item in reversed(declared):
             item.undeclare()

@@ -239,7 +239,6 @@ class FleetStats(WireModel):
     tile_count: int = Field(ge=0)
     uptime_s: NonNegative
     robots: tuple[RobotIngest, ...]
-    observations_missed: int = Field(default=0, ge=0, description="samples Zenoh's miss detection reported lost in transit (re-sent by outboxes)")
     store_error: str | None = Field(default=None, description="why the last commit failed; None once a commit succeeds again")
     store_failures: int = Field(default=0, ge=0, description="batches whose commit failed (not acknowledged, not kept)")
 

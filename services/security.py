@@ -9,17 +9,13 @@ can never be named like a service, nor one robot like another).
 The router's access control is built from the usernames in that same file (`acl_config`), so adding
 a robot is one ``rollmap secrets init --robots ...`` and a router restart. The rules, default deny:
 
-- robot R: put/delete/liveliness tokens only under ``rollmap/robots/R/**`` (and the advanced
-  publisher's ``@adv`` keys below it: its sample cache queryable and heartbeats), and receives its
-  own acknowledgements on ``rollmap/map/ack/R``;
-- mapper: subscribes to every robot's observations and liveliness, queries the robots' observation
-  caches, declares the queryables under ``rollmap/map/q/**`` and publishes ``rollmap/map/**``;
+- robot R: put/delete/liveliness tokens only under ``rollmap/robots/R/**``, and receives its own
+  acknowledgements on ``rollmap/map/ack/R``; it declares no queryable and answers no query;
+- mapper: subscribes to every robot's observations and liveliness, declares the queryables under
+  ``rollmap/map/q/**`` and publishes ``rollmap/map/**``;
 - api: queries ``rollmap/map/q/**`` and subscribes to the robots' poses, status, observations and
   liveliness and to the map updates; it publishes nothing;
 - nobody but the mapper may declare a queryable on (or reply under) ``rollmap/map/q/**``.
-
-Zenoh's ``*``/``**`` never match a chunk starting with ``@`` (verbatim chunks), which is why the
-advanced pub/sub keys (``.../observation/@adv/...``) are listed explicitly.
 
 On disk (`write_fleet_secrets`, every file mode 0600 in a 0700 directory):
 ``zenoh-users.txt`` (router only), ``mapper.cred``, ``api.cred``, ``robots/<robot_id>.cred`` (each one
@@ -46,10 +42,7 @@ USERS_FILE = "zenoh-users.txt"
 API_TOKEN_FILE = "api-token"
 ROBOTS_DIR = "robots"
 
-_ADV = "@adv/**"
-"""Below a key: the advanced publisher/subscriber's own keys (cache queryable, heartbeat, tokens)."""
-
-ROBOT_MESSAGES = ["put", "delete", "liveliness_token", "declare_queryable", "reply", "declare_subscriber"]
+ROBOT_MESSAGES = ["put", "delete", "liveliness_token"]
 """What a robot may send into the router, all under its own key space."""
 
 
@@ -147,15 +140,13 @@ def _rule(rule_id: str, messages: list[str], flows: list[str], key_exprs: list[s
 def robot_rules(robot_id: str) -> list[dict]:
     """Robot R's own key space: ``rollmap/robots/R/**`` plus the ack key the mapper answers on."""
     own = f"{keys.PREFIX}/robots/{keys.check_robot_id(robot_id)}"
-    space = [f"{own}/**", f"{own}/*/{_ADV}"]
+    space = [f"{own}/**"]
     ack = keys.ack_key(robot_id)
     return [
         _rule(f"robot-{robot_id}-send", ROBOT_MESSAGES, ["ingress"], space),
         # who subscribes to robots' keys (else the robot's session filters its puts out as unwanted)
         _rule(f"robot-{robot_id}-interest", ["declare_subscriber", "declare_liveliness_subscriber"], ["egress"],
-              [f"{keys.PREFIX}/robots/**", f"{keys.PREFIX}/robots/*/*/{_ADV}"]),
-        # the mapper's queries of its observation cache
-        _rule(f"robot-{robot_id}-cache", ["query"], ["egress"], space),
+              [f"{keys.PREFIX}/robots/**"]),
         # its own liveliness, as a container healthcheck run with its credentials asks for it
         _rule(f"robot-{robot_id}-self", ["liveliness_query", "declare_liveliness_subscriber"], ["ingress"], space),
         _rule(f"robot-{robot_id}-self-recv", ["liveliness_token", "reply"], ["egress"], space),
@@ -167,12 +158,10 @@ def robot_rules(robot_id: str) -> list[dict]:
 
 def mapper_rules() -> list[dict]:
     robots = f"{keys.PREFIX}/robots/**"
-    observation_adv = f"{keys.robot_wildcard('observation')}/{_ADV}"
     return [
-        _rule("mapper-ingest", ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "query"],
-              ["ingress"], [robots, observation_adv]),
-        _rule("mapper-ingest-recv", ["put", "delete", "liveliness_token", "reply", "declare_queryable"],
-              ["egress"], [robots, observation_adv]),
+        _rule("mapper-ingest", ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
+              ["ingress"], [robots]),
+        _rule("mapper-ingest-recv", ["put", "delete", "liveliness_token"], ["egress"], [robots]),
         _rule("mapper-serve", ["declare_queryable", "reply", "put", "delete"], ["ingress"],
               [f"{keys.PREFIX}/map/**"]),
         _rule("mapper-serve-recv", ["query", "declare_subscriber"], ["egress"], [f"{keys.PREFIX}/map/**"]),

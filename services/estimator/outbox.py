@@ -2,8 +2,8 @@
 until the mapper acknowledges it as committed to the map's database.
 
 Why: Zenoh delivers reliably only while a link exists. A ``put`` during a partition or a router
-restart does not raise, the data is just gone, and a robot's advanced-publisher cache is in memory
-(lost with the robot process) and bounded. With the outbox, what the mapper has not acknowledged is
+restart does not raise, the data is just gone, and an in-memory cache (Zenoh's advanced publisher)
+is lost with the robot process and bounded. With the outbox, what the mapper has not acknowledged is
 re-sent, after a partition of any length, a router or mapper restart, a disk-full mapper or a robot
 restart; the mapper applies each ``(robot, run, seq)`` once, so re-sending is always safe.
 

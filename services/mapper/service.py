@@ -1,8 +1,9 @@
 """The mapper's Zenoh shell: subscriber FIFO -> one worker applying batches; queryables; updates.
 
-- One advanced subscriber on ``rollmap/robots/*/observation`` (with history from the robots'
-  publication caches, so a restarted mapper fetches what it missed; duplicates fall out by seq).
-  Its samples wait in a Rust-side FIFO (`INBOX_SAMPLES`); when that is full Zenoh waits, which
+- One plain subscriber on ``rollmap/robots/*/observation``. What it misses (a mapper that was
+  down, a link that was cut) the robots' durable outboxes re-send until it is acknowledged, and
+  duplicates fall out by seq, so the subscriber needs no history or recovery of its own (see below
+  why it is not Zenoh's advanced subscriber). Its samples wait in a Rust-side FIFO (`INBOX_SAMPLES`); when that is full Zenoh waits, which
   pushes back on the robots' BLOCK publishers, so nothing is dropped. The worker drains it itself:
   no Python callback runs per sample (a callback thread took the GIL from the worker once per
   sample).
@@ -25,14 +26,15 @@
   acknowledged; the in-memory map is reloaded from the database, so it holds only what is stored
   and the robots' outboxes re-send the rest. The next batch tries again.
 
-Why robots must use the advanced publisher (`services.mapper.client.observation_publisher`): the
-advanced subscriber orders samples *without* a publisher sequence number by their timestamp, per
-timestamp source, and drops any that is not newer than the last one delivered. Routers stamp
-samples, so every plain robot publisher shares the router's clock as source; with many robots on
-concurrent links a few samples arrive with an older stamp than one just delivered and vanish
-silently (46 of 100 robots lost 1-3 of 200 in the ingest benchmark). Advanced publishers number
-their samples per source: the subscriber detects a gap, recovers it from the publisher's cache, and
-reports what it cannot (`observations_missed`).
+Why not Zenoh's advanced subscriber (history from the robots' publication caches, gap detection
+and recovery): the outboxes already give all of that, for longer outages than an in-memory cache
+holds, and the advanced subscriber cost the mapper's process ~11 us more per sample in Zenoh's own
+threads (~31 against ~20 us at a paced 10k/s), CPU that the worker lacks on two shared cores. With
+it, the ingest benchmark's publish-to-visible latency at 10k observations/s was 19-22 ms median and
+110-134 ms p99 in 5 runs; with the plain subscriber, in the same session and alternating, 11-14 ms
+and 60-107 ms in 6. It also needs advanced publishers: it orders samples without a publisher
+sequence number by their router timestamp and drops any that is not newer than the last one
+delivered (46 of 100 plain robot publishers lost 1-3 of 200 in the ingest benchmark).
 """
 
 from __future__ import annotations
@@ -49,7 +51,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import zenoh
-import zenoh.ext
 import zenoh.handlers
 
 from schemas import keys
@@ -80,8 +81,6 @@ ACK_REPEAT_S = 1.0
 """Acknowledgements of live robots are published again this often (a cut-off robot missed them)."""
 ACK_REPEAT_WINDOW_S = 3600.0
 """Only runs applied to within this long are re-acknowledged (bounds the repeats per robot)."""
-HISTORY_MAX_SAMPLES = 1000
-"""Samples per robot asked from the robots' caches when the mapper (re)starts."""
 INBOX_SAMPLES = 16384
 """Observation samples Zenoh holds for the worker (~20 MB at most; full: Zenoh waits, nothing is lost)."""
 QUERY_INBOX = 1024
@@ -163,8 +162,6 @@ class MapperService:
         self.batch_observations = registry.histogram(
             "rollmap_mapper_batch_observations", "Samples per applied batch (small batches cost more per observation)",
             buckets=BATCH_SIZE_BUCKETS)
-        self.missed = registry.counter("rollmap_mapper_observations_missed_total",
-                                       "Observation samples Zenoh reported lost in transit")
         self.store_failures = registry.counter("rollmap_mapper_store_failures_total",
                                                "Batches whose SQLite commit failed (not acknowledged)")
         self.store_error: str | None = None
@@ -185,12 +182,8 @@ class MapperService:
     def start(self) -> "MapperService":
         s = self.session
         self._updates = s.declare_publisher(keys.MAP_UPDATES, congestion_control=zenoh.CongestionControl.BLOCK)
-        self._observations = zenoh.ext.declare_advanced_subscriber(
-            s, keys.robot_wildcard("observation"), zenoh.handlers.FifoChannel(INBOX_SAMPLES),
-            history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=HISTORY_MAX_SAMPLES),
-            recovery=zenoh.ext.RecoveryConfig(heartbeat=True),
-        )
-        self._declared.append(self._observations.sample_miss_listener(self._on_miss))
+        self._observations = s.declare_subscriber(keys.robot_wildcard("observation"),
+                                                  zenoh.handlers.FifoChannel(INBOX_SAMPLES))
         self._declared.append(s.liveliness().declare_subscriber(keys.ALIVE_WILDCARD, self._on_alive, history=True))
         handlers = {
             keys.Q_META: lambda q: self.state.meta(),
@@ -224,12 +217,6 @@ class MapperService:
         self.store.close()
 
     # ---- ingest --------------------------------------------------------------------------------
-
-    def _on_miss(self, miss) -> None:
-        """Samples a robot's cache could no longer supply: its outbox re-sends them (no ack covers them)."""
-        self.missed.inc(miss.nb)
-        log.warning("%d observation sample(s) from %s lost in transit; waiting for the outbox to re-send",
-                    miss.nb, miss.source)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         try:
@@ -451,7 +438,7 @@ class MapperService:
             queue_depth=self.pending, update_seq=self.state.update_seq,
             cell_count=self.state.grid.cell_count, tile_count=len(self.state.grid.tiles),
             uptime_s=time.monotonic() - self.started_monotonic, robots=robots,
-            observations_missed=int(sum(self.missed.values().values())), store_error=self.store_error,
+            store_error=self.store_error,
             store_failures=int(sum(self.store_failures.values().values())),
         )
 

@@ -54,11 +54,10 @@ def test_access_control_gives_each_robot_only_its_own_key_space():
     policy = {p["subjects"][0]: p["rules"] for p in acl["policies"]}
     sends = [rules[rid] for rid in policy["robot-r1"] if "ingress" in rules[rid]["flows"]]
     assert {k for r in sends for k in r["key_exprs"]} == {
-        "rollmap/robots/r1/**", "rollmap/robots/r1/*/@adv/**", "rollmap/map/ack/r1"}
+        "rollmap/robots/r1/**", "rollmap/map/ack/r1"}
     queryable_grants = {p_subject for p_subject, ids in policy.items()
                         for rid in ids if "declare_queryable" in rules[rid]["messages"]
-                        and "ingress" in rules[rid]["flows"]
-                        and any(k.startswith("rollmap/map") for k in rules[rid]["key_exprs"])}
+                        and "ingress" in rules[rid]["flows"]}
     assert queryable_grants == {"mapper"}
 
 

@@ -146,7 +146,12 @@ class OutboxPublisher:
         self.acks = 0
         self.rejected_acks = 0
         self._fresh: queue.SimpleQueue[OutboxEntry | None] = queue.SimpleQueue()
-        self._sent_at: dict[tuple[str, int], float] = {}
+        self._sent_at: dict[tuple[str, int], float] = {(e.run_id, e.seq): float("-inf")
+                                                       for e in outbox.pending(RESEND_BATCH)}
+        """When this process last published each pending observation. What a previous process left is
+        due at once; any other one counts from when `_resend_stale` first sees it pending: `send`
+        stores an observation a moment before it hands it to the sender thread, and in between it
+        is fresh, not stale (counted as stale, it went out twice)."""
         self._ack_advanced_s = float("-inf")  # what a previous process left pending goes out at the first tick
         self._publisher = observation_publisher(session, robot_id)
         self._ack_sub = session.declare_subscriber(keys.ack_key(robot_id), self._on_ack)
@@ -221,7 +226,7 @@ class OutboxPublisher:
             live = {(e.run_id, e.seq) for e in pending}
             self._sent_at = {k: t for k, t in self._sent_at.items() if k in live}
         for entry in pending:
-            if now - self._sent_at.get((entry.run_id, entry.seq), 0.0) >= self.resend_after_s:
+            if now - self._sent_at.setdefault((entry.run_id, entry.seq), now) >= self.resend_after_s:
                 self._put(entry)
                 self.resent += 1
                 RESENT.inc(robot_id=self.robot_id)

@@ -3,8 +3,9 @@
 - One plain subscriber on ``rollmap/robots/*/observation``. What it misses (a mapper that was
   down, a link that was cut) the robots' durable outboxes re-send until it is acknowledged, and
   duplicates fall out by seq, so the subscriber needs no history or recovery of its own (see below
-  why it is not Zenoh's advanced subscriber). Its samples wait in a Rust-side FIFO (`INBOX_SAMPLES`); when that is full Zenoh waits, which
-  pushes back on the robots' BLOCK publishers, so nothing is dropped. The worker drains it itself:
+  why it is not Zenoh's advanced subscriber). Its samples wait in a Rust-side FIFO
+  (`INBOX_SAMPLES`); when that is full Zenoh waits, which pushes back on the robots' BLOCK
+  publishers, so nothing is dropped. The worker drains it itself:
   no Python callback runs per sample (a callback thread took the GIL from the worker once per
   sample).
 - The worker drains up to ``max_batch`` samples, validates each (every reject is counted by reason

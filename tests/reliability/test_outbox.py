@@ -1,9 +1,17 @@
 """The robot's durable outbox: stored before publishing, pruned only by acknowledgement, kept across
-a restart of the robot process."""
+a restart of the robot process; and its publisher, which re-sends only what is stale."""
 
 from __future__ import annotations
 
-from services.estimator.outbox import Outbox
+import time
+
+import zenoh
+
+from schemas import keys
+from services.estimator.outbox import Outbox, OutboxPublisher
+from services.zenoh_config import client_config
+
+from stack import start_router
 
 
 def test_outbox_keeps_until_acked_and_survives_reopen(tmp_path):
@@ -32,3 +40,33 @@ def test_outbox_bound_drops_oldest_and_counts(tmp_path):
     assert [e.seq for e in box.pending()] == [3, 4, 5, 6, 7]
     assert box.dropped == 3
     box.close()
+
+
+def test_publisher_resends_only_stale_observations(service_children, tmp_path, free_port):
+    """No acknowledgement ever comes here, so everything pending is re-sent after ``resend_after_s``.
+    What a previous process left goes out at the first tick. An observation stored but not yet
+    handed to the sender thread (the moment inside `send`, frozen by storing it directly) is fresh:
+    counted as stale at once, it went out twice in about 1 of 30 sends of a 5-robot fleet."""
+    _, endpoint = start_router(service_children, tmp_path, free_port)
+    resend_after_s = 1.0
+    box = Outbox(tmp_path / "r1.outbox")
+    box.add("run", 0, b"left by the previous process")
+    received: list[tuple[float, bytes]] = []
+    with zenoh.open(client_config(endpoint)) as session:
+        sub = session.declare_subscriber(keys.robot_key("r1", "observation"),
+                                         lambda s: received.append((time.monotonic(), s.payload.to_bytes())))
+        time.sleep(0.5)
+        t0 = time.monotonic()
+        sender = OutboxPublisher(session, "r1", box, resend_after_s=resend_after_s, tick_s=0.02)
+        box.add("run", 1, b"stored, not yet handed over")
+        time.sleep(0.5)
+        early = list(received)
+        time.sleep(0.8)
+        sender.close()
+        sub.undeclare()
+    box.close()
+    assert [body for _, body in early] == [b"left by the previous process"]
+    assert early[0][0] - t0 < 0.3
+    late = [(t - t0, body) for t, body in received if body == b"stored, not yet handed over"]
+    assert len(late) == 1 and resend_after_s <= late[0][0] < 1.3, late
+    assert sender.resent == 3  # the first one went out again with it, 1 s after its first re-send

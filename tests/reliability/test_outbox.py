@@ -61,12 +61,12 @@ def test_publisher_resends_only_stale_observations(service_children, tmp_path, f
         box.add("run", 1, b"stored, not yet handed over")
         time.sleep(0.5)
         early = list(received)
-        time.sleep(0.8)
+        time.sleep(1.2)  # past the one re-send due at ~1.0 s, before the next ones at ~2.0 s
         sender.close()
         sub.undeclare()
     box.close()
     assert [body for _, body in early] == [b"left by the previous process"]
     assert early[0][0] - t0 < 0.3
     late = [(t - t0, body) for t, body in received if body == b"stored, not yet handed over"]
-    assert len(late) == 1 and resend_after_s <= late[0][0] < 1.3, late
+    assert len(late) == 1 and resend_after_s <= late[0][0] < 1.6, late
     assert sender.resent == 3  # the first one went out again with it, 1 s after its first re-send

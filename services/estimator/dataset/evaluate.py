@@ -18,7 +18,16 @@ further window features (spectra of current and speed, left-right differences, d
 statistics, current per speed, the samples in time order; the last lowers grouped to 66.7 %);
 random convolution kernels over the window's current, speed, yaw rate and rolling torque
 (ROCKET-style, 300 kernels, their proportion of positive values and maximum: 69.4 % alone with a
-ridge classifier, 89.3 % added to these features).
+ridge classifier, 89.3 % added to these features). Also measured and not kept, against 90.7 %:
+bagging six 100-tree forests, each on a class-balanced sample of every window start (90.9 %);
+skid-steer turn features (outer and inner current sum and difference, the turn ratio
+``(v_R - v_L) / (|v_R + v_L| + |v_R - v_L|)``, their slopes, means over turning samples only:
+90.7 %); soft votes with k-nearest neighbours or logistic regression on quantile-scaled features
+(89.9-90.7 %); per-terrain regressors of the current on outer and inner wheel speed and
+acceleration, their residuals under each terrain hypothesis as features (90.8 %); entropy
+criterion, log2 features, two-sample leaves, balanced class weights, random forest (90.4-90.8 %).
+Even ASPHALT's probability scaled up by a factor tuned on the test folds themselves reaches only
+91.0 %: its errors are turning windows at about 0.2 m/s whose currents match SNOW's.
 
 Two levels of sample are scored in every fold. *Per window*: each 1.7 s window is one test
 sample, as in the authors' code (``augment_data`` windows the test partitions too and the CNN

@@ -75,12 +75,11 @@ def run(args: argparse.Namespace) -> int:
         return 2
     for message in dataset.rejected:
         print(f"rollmap dataset evaluate: rejected {message}", file=sys.stderr)
-    row_labelled = any(run.row_labels is not None for run in dataset.mixed)
-    steps = args.folds * len(protocols) * (2 if row_labelled else 1) + (1 if dataset.mixed else 0)
-    with tqdm(total=steps, desc="evaluate", file=sys.stderr, disable=None) as bar:
+    with tqdm(desc="evaluate", file=sys.stderr, disable=None) as bar:
 
-        def progress(step: str) -> None:
-            bar.set_postfix_str(step)
+        def progress(step: str, total: int) -> None:
+            bar.total = total
+            bar.set_postfix_str(step, refresh=False)
             bar.update(1)
 
         try:

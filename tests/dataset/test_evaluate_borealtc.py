@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from rollmap.cli import main
-from services.estimator.dataset.evaluate import PreparedDataset, classification_metrics, prepare
+from services.estimator.dataset.evaluate import PreparedDataset, classification_metrics, evaluate_dataset, prepare
 from services.estimator.dataset.protocol import PARTITION_S, WINDOW_S, partition_runs, place_windows, samples_for
 from services.estimator.dataset.reader import load_dataset, load_mapping_and_profile
 
@@ -41,7 +41,7 @@ def test_a_partition_sample_is_every_window_inside_it():
     prepared = PreparedDataset(
         runs=[], features=features, partitions=parts, windows=place_windows(parts, window),
         labels=["A", "B"], feature_names=["run", "start"], sample_period_s=period,
-        stretch_features=np.empty((0, 2)), stretch_labels=np.empty(0, str),
+        stretch_features=np.empty((0, 2)), stretch_labels=np.empty(0, str), mixed_runs=[], mixed_features=[],
     )
     assert prepared.windows_per_partition == 22
     chosen = np.array([0, 3, len(parts) - 1])
@@ -63,6 +63,24 @@ def test_stretch_windows_train_only_on_terrains_that_runs_have(tmp_path):
     assert prepared.labels == ["ICE", "SNOW"]
     assert prepared.stretch_labels.tolist() == ["SNOW"] * (20 - samples_for(WINDOW_S, PERIOD_S) + 1)
     assert prepared.stretch_features.shape == (10, len(prepared.feature_names))
+    (mixed_features,) = prepared.mixed_features
+    assert np.array_equal(prepared.stretch_features, mixed_features[:10], equal_nan=True)  # the MIXED run's first 10 window starts
+
+
+def test_progress_counts_the_folds_that_run(tmp_path):
+    """Two runs per terrain cap the grouped protocol at 2 folds whatever is asked; the progress
+    total says so from the first step: 3 + 3 published (with and without stretches), 2 + 2
+    grouped, 1 MIXED run."""
+    for terrain in ("ICE", "SNOW"):
+        for run in ("pro_00", "pro_01"):
+            write_csv(tmp_path / terrain / f"{run}.csv", HEADER, wheel_rows(110))
+    write_csv(tmp_path / "MIXED" / "pro_00.csv", HEADER + ",terrain", [f"{row},SNOW" for row in wheel_rows(40)])
+    mapping, profile = load_mapping_and_profile(None)
+    steps: list[tuple[str, int]] = []
+    report = evaluate_dataset(load_dataset(tmp_path, mapping), mapping, profile, n_folds=3, progress=lambda *step: steps.append(step))
+    assert [total for _, total in steps] == [11] * 11
+    assert [result["n_folds"] for result in report["protocols"].values()] == [3, 3, 2, 2]
+    assert steps[-1][0] == "mixed run MIXED/pro_00"
 
 
 @pytest.mark.skipif(not DATA.is_dir(), reason=f"BorealTC data not found at {DATA} (set ROLLMAP_BOREALTC)")

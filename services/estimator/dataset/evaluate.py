@@ -38,7 +38,11 @@ acceleration, their residuals under each terrain hypothesis as features (90.8 %)
 criterion, log2 features, two-sample leaves, balanced class weights, random forest (90.4-90.8 %).
 Against 91.65 % with the MIXED stretches: the 30, 50 or 70 features of highest importance in each
 training fold (90.8, 91.3, 91.4 %), and the fold's linear discriminants or 20 principal components
-of the scaled features appended as oblique directions (91.5-91.6 %; grouped 73.3-73.6 %).
+of the scaled features appended as oblique directions (91.5-91.6 %; grouped 73.3-73.6 %); balanced
+class weights, now that the stretches unbalance the training set (91.55 %); each tree on a
+bootstrap half of the windows (91.3 %); and further sorted window signals per side or summed
+(wheel speeds 91.4 %, current sum and left-right difference 91.3 %), or the mean current per
+wheel-speed band (91.35 %, grouped 73.65 %).
 Even ASPHALT's probability scaled up by a factor tuned on the test folds themselves reaches only
 91.0 %: its errors are turning windows at about 0.2 m/s whose currents match SNOW's.
 
@@ -89,7 +93,11 @@ from services.estimator.dataset.segment import viterbi_labels
 from services.estimator.profile import RobotProfile
 
 CLASSIFIER_NAME = "ExtraTreesClassifier(n_estimators=300, max_features='sqrt')"
-Progress = Callable[[str], None]
+FoldProgress = Callable[[str], None]
+"""Called after each fold of one protocol with the step's name."""
+Progress = Callable[[str, int], None]
+"""Called after each step of a whole evaluation with the step's name and the number of steps in
+all, so that a progress bar sizes itself from the same folds that the evaluation runs."""
 # Prior of the MIXED decoding, fixed before looking at the run: one terrain lasts about 30 s of
 # driving, so a change per sample has prior probability period / 30 s and costs log(30 s / period).
 TERRAIN_STRETCH_S = 30.0
@@ -126,8 +134,9 @@ def classification_metrics(y_true: np.ndarray, y_pred: np.ndarray, labels: list[
 
 @dataclass(frozen=True)
 class PreparedDataset:
-    """Every run's window features at every start, with the protocol's partitions and windows,
-    and the windows of the row-labelled runs' labelled stretches (``stretch_features`` rows,
+    """Every run's window features at every start, with the protocol's partitions and windows;
+    the row-labelled runs (``mixed_runs``) with their window features at every start
+    (``mixed_features``), and the windows of their labelled stretches (``stretch_features`` rows,
     ``stretch_labels``), which only ever train."""
 
     runs: list[WheelRun]
@@ -139,6 +148,8 @@ class PreparedDataset:
     sample_period_s: float
     stretch_features: np.ndarray
     stretch_labels: np.ndarray
+    mixed_runs: list[WheelRun]
+    mixed_features: list[np.ndarray]
 
     def window_matrix(self, index: np.ndarray) -> np.ndarray:
         w = self.windows
@@ -166,14 +177,14 @@ def prepare(dataset: Dataset, mapping: DatasetMapping, profile: RobotProfile) ->
     features = [run_window_features(wheel_signals(run, profile, mapping.current, period), window) for run in runs]
     terrains = sorted({r.terrain for r in runs})
     names = feature_names(window, period)
+    mixed_runs = [run for run in dataset.mixed if run.row_labels is not None]
+    mixed_features = [run_window_features(wheel_signals(run, profile, mapping.current, period), window) for run in mixed_runs]
     # Row labels naming a terrain that no run has are never tested, so they do not train either.
     stretch_features, stretch_labels = [np.empty((0, len(names)))], [np.empty(0, str)]
-    for run in dataset.mixed:
-        if run.row_labels is None:
-            continue
+    for run, run_features in zip(mixed_runs, mixed_features):
         starts, labels = labelled_stretch_windows(run.row_labels, window)
         known = np.isin(labels, terrains)
-        stretch_features.append(run_window_features(wheel_signals(run, profile, mapping.current, period), window)[starts[known]])
+        stretch_features.append(run_features[starts[known]])
         stretch_labels.append(labels[known])
     partitions = partition_runs([r.n_samples for r in runs], [r.terrain for r in runs], samples_for(PARTITION_S, period))
     return PreparedDataset(
@@ -186,7 +197,19 @@ def prepare(dataset: Dataset, mapping: DatasetMapping, profile: RobotProfile) ->
         sample_period_s=period,
         stretch_features=np.vstack(stretch_features),
         stretch_labels=np.concatenate(stretch_labels),
+        mixed_runs=mixed_runs,
+        mixed_features=mixed_features,
     )
+
+
+def protocol_folds(prepared: PreparedDataset, protocol: str, n_folds: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(train, test) partition indices of each fold of ``protocol`` ("published" or "grouped")."""
+    parts = prepared.partitions
+    if protocol == "published":
+        return published_folds(parts, n_folds, seed)
+    if protocol == "grouped":
+        return grouped_folds(parts, np.array([r.run_id for r in prepared.runs]), n_folds, seed)
+    raise ValueError(f"unknown protocol {protocol!r} (published or grouped)")
 
 
 def evaluate_protocol(
@@ -196,18 +219,13 @@ def evaluate_protocol(
     n_folds: int = 5,
     seed: int = 0,
     train_on_stretches: bool = False,
-    progress: Progress | None = None,
+    progress: FoldProgress | None = None,
 ) -> dict:
     """Cross-validated metrics of one protocol ("published" or "grouped") over all windows; with
     ``train_on_stretches`` every fold also trains on the row-labelled runs' stretch windows."""
     parts = prepared.partitions
     run_ids = np.array([r.run_id for r in prepared.runs])
-    if protocol == "published":
-        folds = published_folds(parts, n_folds, seed)
-    elif protocol == "grouped":
-        folds = grouped_folds(parts, run_ids, n_folds, seed)
-    else:
-        raise ValueError(f"unknown protocol {protocol!r} (published or grouped)")
+    folds = protocol_folds(prepared, protocol, n_folds, seed)
     y = prepared.windows.label.astype(str)
     y_part = parts.label.astype(str)
     n_per_part = prepared.windows_per_partition
@@ -318,22 +336,20 @@ def match_transitions(true_tr: list[dict], predicted_tr: list[dict], tolerance_m
 
 def evaluate_mixed(
     prepared: PreparedDataset,
-    run: WheelRun,
-    mapping: DatasetMapping,
+    index: int,
     profile: RobotProfile,
     *,
     seed: int = 0,
     transition_tolerance_m: float = 5.0,
 ) -> dict:
-    """Classify the row-labelled run along its path; report sample accuracy and transitions."""
-    if run.row_labels is None:
-        raise ValueError(f"{run.source}: no per-row label column, cannot evaluate transitions")
-    period = mapping.timing.sample_period_s
+    """Classify row-labelled run ``prepared.mixed_runs[index]`` along its path; report sample
+    accuracy and transitions."""
+    run, feats = prepared.mixed_runs[index], prepared.mixed_features[index]
+    period = prepared.sample_period_s
     window = prepared.windows.length
     y = prepared.windows.label.astype(str)
     with threadpool_limits(1):
         model = make_classifier(seed).fit(prepared.window_matrix(np.arange(len(y))), y)
-        feats = run_window_features(wheel_signals(run, profile, mapping.current, period), window)
         proba = model.predict_proba(feats)
     classes = np.asarray(model.classes_)
     # The 5 s decision: mean probability of the windows inside the centred partition span.
@@ -401,17 +417,22 @@ def evaluate_dataset(
         "rejected_files": dataset.rejected,
         "protocols": {},
     }
-    for protocol in protocols:
-        report["protocols"][protocol] = evaluate_protocol(prepared, protocol, n_folds=n_folds, seed=seed, progress=progress)
-        if prepared.stretch_labels.size:
-            report["protocols"][f"{protocol}_with_stretches"] = evaluate_protocol(
-                prepared, protocol, n_folds=n_folds, seed=seed, train_on_stretches=True, progress=progress
-            )
-    report["mixed"] = [
-        evaluate_mixed(prepared, run, mapping, profile, seed=seed) for run in dataset.mixed if run.row_labels is not None
-    ]
-    if progress and report["mixed"]:
-        progress("mixed runs")
+    stretch_variants = (False, True) if prepared.stretch_labels.size else (False,)
+    variants = [(protocol, stretches) for protocol in protocols for stretches in stretch_variants]
+    total = sum(len(protocol_folds(prepared, protocol, n_folds, seed)) for protocol, _ in variants) + len(prepared.mixed_runs)
+
+    def step(name: str) -> None:
+        if progress:
+            progress(name, total)
+
+    for protocol, stretches in variants:
+        report["protocols"][f"{protocol}_with_stretches" if stretches else protocol] = evaluate_protocol(
+            prepared, protocol, n_folds=n_folds, seed=seed, train_on_stretches=stretches, progress=step
+        )
+    report["mixed"] = []
+    for k, run in enumerate(prepared.mixed_runs):
+        report["mixed"].append(evaluate_mixed(prepared, k, profile, seed=seed))
+        step(f"mixed run {run.run_id}")
     for protocol, key in (("published", "accuracy_published_protocol"), ("grouped", "accuracy_grouped_by_run")):
         result = report["protocols"].get(f"{protocol}_with_stretches")
         report[f"{key}_with_stretches"] = result["accuracy"] if result else None

@@ -42,7 +42,9 @@ of the scaled features appended as oblique directions (91.5-91.6 %; grouped 73.3
 class weights, now that the stretches unbalance the training set (91.55 %); each tree on a
 bootstrap half of the windows (91.3 %); and further sorted window signals per side or summed
 (wheel speeds 91.4 %, current sum and left-right difference 91.3 %), or the mean current per
-wheel-speed band (91.35 %, grouped 73.65 %).
+wheel-speed band (91.35 %, grouped 73.65 %). Averaging each test window's probabilities with those
+of its left-right mirror image gives 88.6 %: the forest uses which side reads what (on a skid-steer
+robot, which side is the outer one in a turn), and a mirror image swaps them.
 Even ASPHALT's probability scaled up by a factor tuned on the test folds themselves reaches only
 91.0 %: its errors are turning windows at about 0.2 m/s whose currents match SNOW's.
 

@@ -16,8 +16,8 @@ DOCKER_ZENOH = Path(__file__).resolve().parents[2] / "docker" / "zenoh"
 @pytest.mark.parametrize(
     "config",
     [
-        pytest.param(lambda: router_config(), id="router"),
-        pytest.param(lambda: client_config(), id="client"),
+        pytest.param(router_config, id="router"),
+        pytest.param(client_config, id="client"),
         pytest.param(lambda: zenoh.Config.from_file(str(DOCKER_ZENOH / "router.json5")), id="compose-router"),
         pytest.param(lambda: zenoh.Config.from_file(str(DOCKER_ZENOH / "client.json5")), id="compose-client"),
     ],

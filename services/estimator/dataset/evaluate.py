@@ -217,17 +217,17 @@ def protocol_folds(prepared: PreparedDataset, protocol: str, n_folds: int, seed:
 def evaluate_protocol(
     prepared: PreparedDataset,
     protocol: str,
+    folds: list[tuple[np.ndarray, np.ndarray]],
     *,
-    n_folds: int = 5,
     seed: int = 0,
     train_on_stretches: bool = False,
     progress: FoldProgress | None = None,
 ) -> dict:
-    """Cross-validated metrics of one protocol ("published" or "grouped") over all windows; with
-    ``train_on_stretches`` every fold also trains on the row-labelled runs' stretch windows."""
+    """Cross-validated metrics over all windows of ``folds`` (``protocol_folds(prepared, protocol,
+    ...)``); with ``train_on_stretches`` every fold also trains on the row-labelled runs' stretch
+    windows."""
     parts = prepared.partitions
     run_ids = np.array([r.run_id for r in prepared.runs])
-    folds = protocol_folds(prepared, protocol, n_folds, seed)
     y = prepared.windows.label.astype(str)
     y_part = parts.label.astype(str)
     n_per_part = prepared.windows_per_partition
@@ -421,7 +421,8 @@ def evaluate_dataset(
     }
     stretch_variants = (False, True) if prepared.stretch_labels.size else (False,)
     variants = [(protocol, stretches) for protocol in protocols for stretches in stretch_variants]
-    total = sum(len(protocol_folds(prepared, protocol, n_folds, seed)) for protocol, _ in variants) + len(prepared.mixed_runs)
+    folds = {protocol: protocol_folds(prepared, protocol, n_folds, seed) for protocol in protocols}
+    total = sum(len(folds[protocol]) for protocol, _ in variants) + len(prepared.mixed_runs)
 
     def step(name: str) -> None:
         if progress:
@@ -429,7 +430,7 @@ def evaluate_dataset(
 
     for protocol, stretches in variants:
         report["protocols"][f"{protocol}_with_stretches" if stretches else protocol] = evaluate_protocol(
-            prepared, protocol, n_folds=n_folds, seed=seed, train_on_stretches=stretches, progress=step
+            prepared, protocol, folds[protocol], seed=seed, train_on_stretches=stretches, progress=step
         )
     report["mixed"] = []
     for k, run in enumerate(prepared.mixed_runs):

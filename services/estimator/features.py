@@ -187,27 +187,25 @@ def _harmonic_design(wheel_angle_rad, n_columns):
 
 
 @njit(cache=True)
-def _window_columns(torque_nm, wheel_angle_rad, q):
-    """One pass over a window's rows (wide history rows: each column read on its own would pull
-    the whole row through the cache again): the torque (n, 2) as contiguous columns (2, n), and
-    block means over ``q`` rows of the torque and of the wheel angle, (2, n // q) each."""
-    n = torque_nm.shape[0]
-    n_blocks = n // q
-    columns = np.empty((2, n))
-    torque_blocks = np.zeros((2, n_blocks))
-    angle_blocks = np.zeros((2, n_blocks))
-    for j in range(n):
-        t0 = torque_nm[j, 0]
-        t1 = torque_nm[j, 1]
-        columns[0, j] = t0
-        columns[1, j] = t1
-        b = j // q
-        if b < n_blocks:
-            torque_blocks[0, b] += t0
-            torque_blocks[1, b] += t1
-            angle_blocks[0, b] += wheel_angle_rad[j, 0]
-            angle_blocks[1, b] += wheel_angle_rad[j, 1]
-    return columns, torque_blocks / q, angle_blocks / q
+def _block_means(torque_nm, wheel_angle_rad, q):
+    """Means over consecutive blocks of ``q`` samples of both wheels' torque and angle (rows of
+    (2, n) arrays), (2, n // q) each, in one pass: four independent sums keep the adder busy.
+    The last ``n % q`` samples are left out."""
+    n_blocks = torque_nm.shape[1] // q
+    torque_blocks = np.empty((2, n_blocks))
+    angle_blocks = np.empty((2, n_blocks))
+    for b in range(n_blocks):
+        t0 = t1 = a0 = a1 = 0.0
+        for j in range(b * q, (b + 1) * q):
+            t0 += torque_nm[0, j]
+            t1 += torque_nm[1, j]
+            a0 += wheel_angle_rad[0, j]
+            a1 += wheel_angle_rad[1, j]
+        torque_blocks[0, b] = t0 / q
+        torque_blocks[1, b] = t1 / q
+        angle_blocks[0, b] = a0 / q
+        angle_blocks[1, b] = a1 / q
+    return torque_blocks, angle_blocks
 
 
 def harmonic_fit(torque_nm: np.ndarray, wheel_angle_rad: np.ndarray, harmonics: int) -> tuple[float, np.ndarray]:
@@ -468,7 +466,9 @@ def window_features(
     direction = 1.0 if speed >= 0 else -1.0
     # block means for the spectrum and the harmonic fit
     q = max(1, math.floor(1.0 / (4.0 * config.keep_max_hz * sample_period_s)))
-    torque_columns, torque_blocks, angle_blocks = _window_columns(rolling_torque_nm, wheel_angle_rad, q)
+    # one row per wheel: views of the estimator's history, which stores each signal contiguously
+    torque_columns = np.asarray(rolling_torque_nm, dtype=np.float64).T
+    torque_blocks, angle_blocks = _block_means(torque_columns, np.asarray(wheel_angle_rad, dtype=np.float64).T, q)
     rotation_hz = abs(speed) / (2.0 * math.pi * wheel_radius_m)
     line_gain = math.sqrt(float(observer_gain2([rotation_hz], observer_bandwidths_radps, q, sample_period_s)[0]))
     stats, psds = [], []

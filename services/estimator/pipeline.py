@@ -4,15 +4,18 @@ window features out (docs/physics.md, "Estimator").
 ``Estimator.feed`` takes chunks of any size. Everything per sample runs in one compiled kernel
 call per chunk (validation, observers, inertial torque, dead reckoning, and the window detector at
 each block boundary) over explicit packed state arrays, so a chunked run equals a run in one piece
-exactly. The kernel writes each sample's outputs into one row of a history slab, which is both the
-chunk's returned signals (a view) and the samples a still-open window will need; feature extraction
-happens in Python only when a window closes. No I/O here: services and the CLI are shells around
-this.
+exactly. The kernel writes each sample's outputs into one column of a history slab, which is both
+the chunk's returned signals (a view) and the samples a still-open window will need; feature
+extraction happens in Python only when a window closes. No I/O here: services and the CLI are
+shells around this.
 
 Why it is built so: at the robot's 2 kHz fed in 50 ms chunks there are 100 samples per call, and
 the per-call cost of Python (argument checks, allocation, loops over blocks) would exceed the
 arithmetic; one call with a few array arguments and no per-chunk allocation keeps the estimator
-thousands of times faster than real time on one core. The compiled steps use numba's
+thousands of times faster than real time on one core. The slab holds one signal per row: a
+window's features then read its two torque rows and two angle rows as contiguous memory, and a new
+slab copies only the rows windows read (``O_WINDOW_FIRST`` on), instead of whole 17-value sample
+rows, which cost a tenth of the run in memory traffic. The compiled steps use numba's
 ``error_model="numpy"`` (no zero check on every division): each divisor is a profile value
 validated > 0 or a time step the kernel has validated first.
 """
@@ -39,19 +42,23 @@ from services.estimator.windows import WindowConfig
 DEFAULT_MAX_WHEEL_SPEED_MPS = 5.0
 # A time step further than this fraction from the profile's period breaks the filters' discretisation.
 PERIOD_TOLERANCE_FRAC = 0.5
-# Rows of history allocated at a time (16 s at 2 kHz); grows when an open window needs more.
-SLAB_ROWS = 1 << 15
+# Samples of history allocated at a time (16 s at 2 kHz); grows when an open window needs more.
+SLAB_SAMPLES = 1 << 15
 
-# Columns of a history row (the kernel's per-sample output).
+# Signals of the history (one row each, one column per sample): the kernel's per-sample output.
 O_DOB = 0  # 0, 1: DOB output, wheel side, N m [left, right]
 O_RTOB = 2  # 2, 3: friction-compensated RTOB output, wheel side, N m
-O_ROLL = 4  # 4, 5: rolling torque (inertial torque of eq. (19) removed), N m
-O_WHEEL_SPEED = 6  # 6, 7: wheel speed, rad/s
-O_X, O_Y, O_YAW = 8, 9, 10  # dead-reckoned pose, m, m, rad (continuous)
-O_SPEED, O_YAW_RATE, O_DISTANCE = 11, 12, 13  # m/s, rad/s, m (path length)
+O_WHEEL_SPEED = 4  # 4, 5: wheel speed, rad/s
+O_SPEED, O_YAW_RATE = 6, 7  # m/s, rad/s
+# From here on, the signals a window reads (``Estimator._windows`` and the detector): a new slab
+# copies only these for the samples an open window still needs.
+O_ROLL = 8  # 8, 9: rolling torque (inertial torque of eq. (19) removed), N m
+O_X, O_Y, O_YAW = 10, 11, 12  # dead-reckoned pose, m, m, rad (continuous)
+O_DISTANCE = 13  # m (path length)
 O_TIME = 14  # s, the input time
 O_ANGLE = 15  # 15, 16: wheel angle from the encoder counts, rad [left, right]
 N_OUT = 17
+O_WINDOW_FIRST = O_ROLL
 
 # Layout of the packed constants vector.
 K_OBS_LEFT = 0  # observer constants of each wheel (observer.observer_constants rows)
@@ -133,8 +140,8 @@ def _check_chunk(time_s, current_ref_a, counts, istate, last_time, period_s, max
 @njit(cache=True, error_model="numpy")
 def _run_chunk(time_s, current_ref_a, counts, history, const, fstate, istate, emitted):
     """Validate the chunk, then run the per-sample recursion over it, updating every state array
-    in place and writing sample ``istate[I_INDEX] + i`` to ``history`` row ``index - base``.
-    Windows that close are written to ``emitted`` (absolute ``[start, stop)`` rows).
+    in place and writing sample ``istate[I_INDEX] + i`` to ``history`` column ``index - base``.
+    Windows that close are written to ``emitted`` (absolute ``[start, stop)`` sample indices).
 
     Returns ``(code, row, wheel, n_emitted)`` with ``_check_chunk``'s error triple; on an error
     no state has changed."""
@@ -151,8 +158,8 @@ def _run_chunk(time_s, current_ref_a, counts, history, const, fstate, istate, em
     state_r = fstate[F_OBS_RIGHT:F_OBS_RIGHT + ob.N_STATE]
     pose = fstate[F_POSE:F_POSE + N_POSE_STATE]
     detector = fstate[F_DETECTOR:]
-    angle_l = history[:, O_ANGLE]
-    angle_r = history[:, O_ANGLE + 1]
+    angle_l = history[O_ANGLE]
+    angle_r = history[O_ANGLE + 1]
     k_l = const[K_RAD_PER_COUNT]
     k_r = const[K_RAD_PER_COUNT + 1]
     radius = const[K_RADIUS]
@@ -189,26 +196,26 @@ def _run_chunk(time_s, current_ref_a, counts, history, const, fstate, istate, em
         speed_r = state_r[ob.S_SPEED_MOTOR] / gear_r
         dead_reckoning_step(pose, radius * delta_l * k_l, radius * delta_r * k_r, track)
         speed, yaw_rate = body_velocity(speed_l, speed_r, radius, track)
-        out = history[index0 + i - base]
-        out[O_DOB] = dob_l
-        out[O_DOB + 1] = dob_r
-        out[O_RTOB] = rtob_l
-        out[O_RTOB + 1] = rtob_r
-        out[O_ROLL] = roll_l
-        out[O_ROLL + 1] = roll_r
-        out[O_WHEEL_SPEED] = speed_l
-        out[O_WHEEL_SPEED + 1] = speed_r
-        out[O_X] = pose[P_X]
-        out[O_Y] = pose[P_Y]
-        out[O_YAW] = pose[P_YAW]
-        out[O_SPEED] = speed
-        out[O_YAW_RATE] = yaw_rate
-        out[O_DISTANCE] = pose[P_DISTANCE]
-        out[O_TIME] = time_s[i]
+        j = index0 + i - base
+        history[O_DOB, j] = dob_l
+        history[O_DOB + 1, j] = dob_r
+        history[O_RTOB, j] = rtob_l
+        history[O_RTOB + 1, j] = rtob_r
+        history[O_ROLL, j] = roll_l
+        history[O_ROLL + 1, j] = roll_r
+        history[O_WHEEL_SPEED, j] = speed_l
+        history[O_WHEEL_SPEED + 1, j] = speed_r
+        history[O_X, j] = pose[P_X]
+        history[O_Y, j] = pose[P_Y]
+        history[O_YAW, j] = pose[P_YAW]
+        history[O_SPEED, j] = speed
+        history[O_YAW_RATE, j] = yaw_rate
+        history[O_DISTANCE, j] = pose[P_DISTANCE]
+        history[O_TIME, j] = time_s[i]
         a_l = c_l * k_l
         a_r = c_r * k_r
-        out[O_ANGLE] = a_l
-        out[O_ANGLE + 1] = a_r
+        history[O_ANGLE, j] = a_l
+        history[O_ANGLE + 1, j] = a_r
         if (index0 + i) % block_n == 0:
             n_emitted = wd.detector_boundary(detector, params, index0 + i, time_s[i], 0.5 * (a_l + a_r),
                                              pose[P_YAW], angle_l, angle_r, base, emitted, n_emitted)
@@ -221,8 +228,8 @@ def _run_chunk(time_s, current_ref_a, counts, history, const, fstate, istate, em
 @njit(cache=True, error_model="numpy")
 def _finish(history, const, fstate, istate, emitted):
     """End of stream: close the detector's open run. Returns the number of windows emitted."""
-    return wd.detector_close(fstate[F_DETECTOR:], const[K_DETECTOR:], history[:, O_ANGLE],
-                             history[:, O_ANGLE + 1], istate[I_BASE], emitted, 0)
+    return wd.detector_close(fstate[F_DETECTOR:], const[K_DETECTOR:], history[O_ANGLE],
+                             history[O_ANGLE + 1], istate[I_BASE], emitted, 0)
 
 
 @njit(cache=True, error_model="numpy")
@@ -237,8 +244,9 @@ class EstimatorChunk:
     ``rtob_torque_nm`` (Fig. 4, friction compensated), ``rolling_torque_nm`` (inertial torque of
     eq. (19)-(20) removed). ``wheel_speed_radps`` (n, 2); pose ``x_m``, ``y_m``, ``yaw_rad``
     (odom frame, yaw continuous), ``speed_mps``, ``yaw_rate_radps``, ``distance_m`` (cumulative
-    path length). ``values`` holds them all, one row per sample, columns ``O_*``; the estimator
-    never writes to rows it has returned.
+    path length). ``values`` holds them all, one row per signal (``O_*``), one column per sample,
+    so the (n, 2) pairs are transposed views; the estimator never writes to samples it has
+    returned.
     """
 
     __slots__ = ("time_s", "values", "windows")
@@ -251,16 +259,16 @@ class EstimatorChunk:
     def __len__(self) -> int:
         return len(self.time_s)
 
-    dob_torque_nm = property(lambda self: self.values[:, O_DOB : O_DOB + 2])
-    rtob_torque_nm = property(lambda self: self.values[:, O_RTOB : O_RTOB + 2])
-    rolling_torque_nm = property(lambda self: self.values[:, O_ROLL : O_ROLL + 2])
-    wheel_speed_radps = property(lambda self: self.values[:, O_WHEEL_SPEED : O_WHEEL_SPEED + 2])
-    x_m = property(lambda self: self.values[:, O_X])
-    y_m = property(lambda self: self.values[:, O_Y])
-    yaw_rad = property(lambda self: self.values[:, O_YAW])
-    speed_mps = property(lambda self: self.values[:, O_SPEED])
-    yaw_rate_radps = property(lambda self: self.values[:, O_YAW_RATE])
-    distance_m = property(lambda self: self.values[:, O_DISTANCE])
+    dob_torque_nm = property(lambda self: self.values[O_DOB : O_DOB + 2].T)
+    rtob_torque_nm = property(lambda self: self.values[O_RTOB : O_RTOB + 2].T)
+    rolling_torque_nm = property(lambda self: self.values[O_ROLL : O_ROLL + 2].T)
+    wheel_speed_radps = property(lambda self: self.values[O_WHEEL_SPEED : O_WHEEL_SPEED + 2].T)
+    x_m = property(lambda self: self.values[O_X])
+    y_m = property(lambda self: self.values[O_Y])
+    yaw_rad = property(lambda self: self.values[O_YAW])
+    speed_mps = property(lambda self: self.values[O_SPEED])
+    yaw_rate_radps = property(lambda self: self.values[O_YAW_RATE])
+    distance_m = property(lambda self: self.values[O_DISTANCE])
 
 
 
@@ -317,7 +325,7 @@ class Estimator:
                                  start_distance_m=start_distance_m)
         self._index = 0  # mirrors istate[I_INDEX]
         self._base = 0  # mirrors istate[I_BASE]
-        self._history = np.empty((0, N_OUT))
+        self._history = np.empty((N_OUT, 0))
         self._spare: np.ndarray | None = None  # the previous history slab
         self._emitted = np.empty((0, 2), dtype=np.int64)
 
@@ -341,7 +349,7 @@ class Estimator:
                 f"encoder_counts {encoder_counts.shape}; expected (n,), (n, 2), (n, 2)"
             )
         row = self._index - self._base
-        if row + n > self._history.shape[0]:
+        if row + n > self._history.shape[1]:
             self._make_room(n)
             row = self._index - self._base
         code, bad_row, wheel, n_windows = _run_chunk(time_s, current_ref_a, encoder_counts, self._history,
@@ -350,34 +358,35 @@ class Estimator:
             self._raise(code, bad_row, wheel, time_s, encoder_counts)
         self._index += n
         windows = self._windows(n_windows) if n_windows else []
-        return EstimatorChunk(time_s, self._history[row:row + n], windows)
+        return EstimatorChunk(time_s, self._history[:, row:row + n], windows)
 
     def finish(self) -> list[WindowFeatures]:
         """End of stream: close the open window, if long enough, and return it."""
-        if not len(self._history):
+        if not self._history.shape[1]:
             return []
         return self._windows(_finish(self._history, self._const, self._fstate, self._istate, self._emitted))
 
     def _make_room(self, n: int) -> None:
-        """A fresh history slab for the next ``n`` samples holding the rows a future window may
-        still need. Rows already returned in chunks stay in the old slab, untouched."""
+        """A fresh history slab for the next ``n`` samples holding the samples a future window
+        may still need, of the signals windows read. Samples already returned in chunks stay in
+        the old slab, untouched."""
         keep = min(max(_keep_from(self._const, self._fstate), self._base), self._index) - self._base
         kept = self._index - self._base - keep
-        rows = max(SLAB_ROWS, 2 * kept + n)
+        samples = max(SLAB_SAMPLES, 2 * kept + n)
         spare = self._spare
         # the previous slab is free again once no returned chunk (a view of it) is alive: then its
         # memory is reused instead of faulting in fresh pages (3: the attribute, ``spare``, the argument)
-        if spare is not None and spare.shape[0] >= rows and sys.getrefcount(spare) <= 3:
+        if spare is not None and spare.shape[1] >= samples and sys.getrefcount(spare) <= 3:
             history = spare
         else:
-            history = np.empty((rows, N_OUT))
-        history[:kept] = self._history[keep:keep + kept]
+            history = np.empty((N_OUT, samples))
+        history[O_WINDOW_FIRST:, :kept] = self._history[O_WINDOW_FIRST:, keep:keep + kept]
         self._spare = self._history
         self._history = history
         self._base += keep
         self._istate[I_BASE] = self._base
         # every window lies in the slab, is disjoint from the others and has >= min_window_n samples
-        self._emitted = np.empty((rows // self._min_window_n + 2, 2), dtype=np.int64)
+        self._emitted = np.empty((samples // self._min_window_n + 2, 2), dtype=np.int64)
 
     def _raise(self, code, row, wheel, time_s, counts) -> None:
         column, what = _ERRORS[code]
@@ -393,12 +402,12 @@ class Estimator:
     def _windows(self, n_windows: int) -> list[WindowFeatures]:
         out = []
         for start, stop in self._emitted[:n_windows].tolist():
-            rows = self._history[start - self._base:stop - self._base]
-            first, last = rows[0], rows[-1]
+            span = self._history[:, start - self._base:stop - self._base]
+            first, last = span[:, 0], span[:, -1]
             features = window_features(
-                time_s=rows[:, O_TIME],
-                rolling_torque_nm=rows[:, O_ROLL:O_ROLL + 2],
-                wheel_angle_rad=rows[:, O_ANGLE:O_ANGLE + 2],
+                time_s=span[O_TIME],
+                rolling_torque_nm=span[O_ROLL:O_ROLL + 2].T,
+                wheel_angle_rad=span[O_ANGLE:O_ANGLE + 2].T,
                 start_pose=tuple(first[O_X:O_YAW + 1]),
                 end_pose=tuple(last[O_X:O_YAW + 1]),
                 distance_m=last[O_DISTANCE] - first[O_DISTANCE],

@@ -421,13 +421,41 @@ def lorentzian_cutoff_hz(freq_hz: np.ndarray, psd: np.ndarray, fit_max_hz: float
     return float(fc_fit * math.sqrt((s0_fit + floor_fit) / (s0_fit - floor_fit)))
 
 
+@njit(cache=True)
+def _mean_std(x):
+    """Mean and population standard deviation, two passes (the second over deviations from the
+    mean, as ``np.std``), four running sums each so that the adds overlap; no temporaries."""
+    n = x.shape[0]
+    m = n - n % 4
+    s0 = s1 = s2 = s3 = 0.0
+    for i in range(0, m, 4):
+        s0 += x[i]
+        s1 += x[i + 1]
+        s2 += x[i + 2]
+        s3 += x[i + 3]
+    for i in range(m, n):
+        s0 += x[i]
+    mean = ((s0 + s1) + (s2 + s3)) / n
+    s0 = s1 = s2 = s3 = 0.0
+    for i in range(0, m, 4):
+        d0, d1, d2, d3 = x[i] - mean, x[i + 1] - mean, x[i + 2] - mean, x[i + 3] - mean
+        s0 += d0 * d0
+        s1 += d1 * d1
+        s2 += d2 * d2
+        s3 += d3 * d3
+    for i in range(m, n):
+        d0 = x[i] - mean
+        s0 += d0 * d0
+    return mean, math.sqrt(((s0 + s1) + (s2 + s3)) / n)
+
+
 def wheel_stats(torque_nm, cutoff_hz: float, eccentricity_nm: float, direction: float,
                 wheel_radius_m: float, normal_load_n: float) -> WheelWindowStats:
     q1, median, q3, low, high, outliers = box_plot(torque_nm)
-    mean = float(np.mean(torque_nm))
+    mean, std = _mean_std(torque_nm)
     return WheelWindowStats(
         mean_torque_nm=mean,
-        std_torque_nm=float(np.std(torque_nm)),
+        std_torque_nm=std,
         q1_nm=q1,
         median_nm=median,
         q3_nm=q3,

@@ -9,7 +9,7 @@ import pytest
 from scipy import optimize, signal
 
 from services.estimator.features import (
-    SpectrumConfig, _grid_start, _order_statistics, _whittle_fit, _whittle_terms, box_plot, harmonic_fit, lorentzian_cutoff_hz,
+    SpectrumConfig, _grid_start, _mean_std, _order_statistics, _whittle_fit, _whittle_terms, box_plot, harmonic_fit, lorentzian_cutoff_hz,
     observer_gain2, welch_psd, window_features,
 )
 
@@ -41,6 +41,19 @@ def test_order_statistics_are_exact(kind):
     assert _order_statistics(x, ranks) == dict(zip(ranks, np.sort(x)[ranks].tolist()))
     q1, median, q3, *_ = box_plot(x)
     np.testing.assert_allclose((q1, median, q3), np.percentile(x, [25, 50, 75]), rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 10_001])
+def test_mean_std_equals_numpy(n):
+    """A torque offset far above its spread: the two passes keep the std exact where one pass of
+    sums of squares would cancel."""
+    x = 1e4 + np.random.default_rng(n).normal(0.0, 0.01, n)
+    mean, std = _mean_std(x)
+    assert mean == pytest.approx(np.mean(x), rel=1e-14)
+    assert std == pytest.approx(np.std(x), rel=1e-9, abs=1e-12)
+    # a row of the estimator's history, strided as a transposed (n, 2) pair is
+    pair = np.column_stack([x, -x])
+    assert _mean_std(pair.T[1]) == pytest.approx((-np.mean(x), np.std(x)), rel=1e-9, abs=1e-12)
 
 
 def test_harmonic_fit_recovers_eccentricity_and_removes_it():

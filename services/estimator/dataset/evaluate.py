@@ -46,7 +46,13 @@ wheel-speed band (91.35 %, grouped 73.65 %). Averaging each test window's probab
 of its left-right mirror image gives 88.6 %: the forest uses which side reads what (on a skid-steer
 robot, which side is the outer one in a turn), and a mirror image swaps them.
 Even ASPHALT's probability scaled up by a factor tuned on the test folds themselves reaches only
-91.0 %: its errors are turning windows at about 0.2 m/s whose currents match SNOW's.
+91.0 %: its errors are turning windows at about 0.2 m/s whose currents match SNOW's, and straight
+windows at FLOORING's one speed. FLOORING is driven only at 0.231 m/s, ASPHALT there for about
+50 s in all (4 runs): of its 183 straight test windows at 0.225-0.24 m/s, 9 % are right (115 read
+FLOORING), against 96 % of its straights above 0.45 m/s, though their current is 1.3 A above
+FLOORING's. A forest without the kinematic features (speeds, acceleration, yaw rates, motion
+fractions, mechanical power) reaches 87.7 %, and soft votes of it with this one 89.9-90.5 %: speed
+tells more windows apart than it confuses.
 
 Two levels of sample are scored in every fold. *Per window*: each 1.7 s window is one test
 sample, as in the authors' code (``augment_data`` windows the test partitions too and the CNN

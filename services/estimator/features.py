@@ -495,8 +495,8 @@ def window_features(
     # block means for the spectrum and the harmonic fit
     q = max(1, math.floor(1.0 / (4.0 * config.keep_max_hz * sample_period_s)))
     # one row per wheel: views of the estimator's history, which stores each signal contiguously
-    torque_columns = np.asarray(rolling_torque_nm, dtype=np.float64).T
-    torque_blocks, angle_blocks = _block_means(torque_columns, np.asarray(wheel_angle_rad, dtype=np.float64).T, q)
+    torque_per_wheel = np.asarray(rolling_torque_nm, dtype=np.float64).T
+    torque_blocks, angle_blocks = _block_means(torque_per_wheel, np.asarray(wheel_angle_rad, dtype=np.float64).T, q)
     rotation_hz = abs(speed) / (2.0 * math.pi * wheel_radius_m)
     line_gain = math.sqrt(float(observer_gain2([rotation_hz], observer_bandwidths_radps, q, sample_period_s)[0]))
     stats, psds = [], []
@@ -509,7 +509,7 @@ def window_features(
             gain2 = observer_gain2(freq, observer_bandwidths_radps, q, sample_period_s)
         psds.append(psd)
         cutoff = lorentzian_cutoff_hz(freq, psd, config.fit_max_hz, gain2)
-        stats.append(wheel_stats(torque_columns[i], cutoff, eccentricity, direction, wheel_radius_m, normal_load_n[i]))
+        stats.append(wheel_stats(torque_per_wheel[i], cutoff, eccentricity, direction, wheel_radius_m, normal_load_n[i]))
     pooled = 0.5 * (psds[0] + psds[1])
     keep = freq <= config.keep_max_hz
     return WindowFeatures(

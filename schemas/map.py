@@ -241,10 +241,16 @@ class FleetStats(WireModel):
     robots: tuple[RobotIngest, ...]
     store_error: str | None = Field(default=None, description="why the last commit failed; None once a commit succeeds again")
     store_failures: int = Field(default=0, ge=0, description="batches whose commit failed (not acknowledged, not kept)")
+    not_mapped: int = Field(default=0, ge=0, description="applied observations placed in no cell: dead-reckoned "
+                            "beyond the drift limit (they are in the run statistics and observations_applied)")
 
 
 class ErrorReply(WireModel):
-    """Body of a query error reply (``query.reply_err``)."""
+    """Body of a query error reply (``query.reply_err``): ``internal`` is false when the query itself
+    is wrong (``field`` names the parameter; the API answers 4xx) and true when the mapper failed on
+    a valid query (the API answers 502), so a client is never told its own request was wrong for a
+    fault of the mapper's."""
 
     error: str
     field: str = ""
+    internal: bool = False

@@ -37,6 +37,20 @@ MAX_TORQUE_SAMPLES = 65_536
 MAX_OUTLIERS = 512
 PROBABILITY_SUM_TOLERANCE = 1e-3
 
+MAX_WHEEL_TORQUE_NM = 1e4
+"""Bound on every wheel torque figure of an observation, N*m: a hundred times what a 100 kg robot's
+wheel motors deliver (the Husky's ~70 N*m). Unbounded finite torques overflowed the mapper's sums of
+squares (``1e200 ** 2``), so the schema refuses them before they reach any sum."""
+MAX_CUTOFF_HZ = 1e5
+"""Bound on a 3 dB cutoff, Hz: fifty times the estimator's 2 kHz sampling rate, so any real spectrum's
+cutoff passes and a sum of cutoffs stays finite."""
+WheelTorque = Annotated[float, Field(ge=-MAX_WHEEL_TORQUE_NM, le=MAX_WHEEL_TORQUE_NM)]
+"""A wheel torque figure, N*m, within +-`MAX_WHEEL_TORQUE_NM`."""
+TorqueSpread = Annotated[float, Field(ge=0, le=MAX_WHEEL_TORQUE_NM)]
+"""A non-negative torque figure (spread, amplitude), N*m, at most `MAX_WHEEL_TORQUE_NM`."""
+Cutoff = Annotated[float, Field(ge=0, le=MAX_CUTOFF_HZ)]
+"""A 3 dB cutoff, Hz, within [0, `MAX_CUTOFF_HZ`]."""
+
 Coordinate = Annotated[float, Field(ge=-1e7, le=1e7)]
 """A path coordinate, metres: bounded so a path placed in ``map`` stays far inside float precision."""
 Point = tuple[Coordinate, Coordinate]
@@ -117,17 +131,17 @@ class WheelStats(WireModel):
     ``tau_roll / (R N_w)``. ``outliers_nm`` is truncated to `MAX_OUTLIERS` values by the sender.
     """
 
-    mean_torque_nm: float
-    std_torque_nm: NonNegative
-    q1_nm: float
-    median_nm: float
-    q3_nm: float
-    whisker_low_nm: float
-    whisker_high_nm: float
-    outliers_nm: tuple[float, ...] = Field(default=(), max_length=MAX_OUTLIERS)
+    mean_torque_nm: WheelTorque
+    std_torque_nm: TorqueSpread
+    q1_nm: WheelTorque
+    median_nm: WheelTorque
+    q3_nm: WheelTorque
+    whisker_low_nm: WheelTorque
+    whisker_high_nm: WheelTorque
+    outliers_nm: tuple[WheelTorque, ...] = Field(default=(), max_length=MAX_OUTLIERS)
     cr: float = Field(ge=-1.0, le=2.0)
-    cutoff_hz: NonNegative | None
-    eccentricity_nm: NonNegative
+    cutoff_hz: Cutoff | None
+    eccentricity_nm: TorqueSpread
 
 
 class ObserverSettings(WireModel):
@@ -172,7 +186,7 @@ class TerrainObservation(WireModel):
     left: WheelStats
     right: WheelStats
     cr: float = Field(ge=-1.0, le=2.0)
-    cutoff_hz: NonNegative | None
+    cutoff_hz: Cutoff | None
     label: Label
     probabilities: dict[Label, Probability] = Field(min_length=1, max_length=MAX_LABELS)
     classifier_method: str = Field(min_length=1, max_length=32)

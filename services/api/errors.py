@@ -10,7 +10,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
-from services.api.mapper_client import MapperContractError, MapperRejected, MapperUnavailable
+from services.api.mapper_client import MapperContractError, MapperFailed, MapperRejected, MapperUnavailable
 
 
 class ApiError(Exception):
@@ -48,5 +48,6 @@ def install_error_handlers(app: FastAPI) -> None:
         return error_response(503, str(exc), None)
 
     @app.exception_handler(MapperContractError)
-    async def _contract(_: Request, exc: MapperContractError) -> JSONResponse:
+    @app.exception_handler(MapperFailed)
+    async def _upstream(_: Request, exc: MapperContractError | MapperFailed) -> JSONResponse:
         return error_response(502, str(exc), None)

@@ -36,6 +36,11 @@ class MapperContractError(RuntimeError):
     """The mapper's reply does not match the reply model (HTTP 502)."""
 
 
+class MapperFailed(RuntimeError):
+    """The mapper answered a valid query with an internal error (``ErrorReply.internal``, HTTP 502):
+    the fault is the mapper's, not the request's."""
+
+
 def selector(key: str, params: dict[str, str] | None = None) -> str:
     """``key?a=1;b=2``: Zenoh selector parameters are ``;``-separated."""
     if not params:
@@ -51,7 +56,7 @@ class MapperClient:
         self._timeout_s = timeout_s
 
     def query_raw(self, key: str, params: dict[str, str] | None = None) -> bytes:
-        """The first OK reply's payload; raises MapperRejected / MapperUnavailable."""
+        """The first OK reply's payload; raises MapperRejected / MapperFailed / MapperUnavailable."""
         replies = self._session.get(selector(key, params), timeout=self._timeout_s)
         for reply in replies:
             if reply.ok is not None:
@@ -105,13 +110,16 @@ def check_reply(key: str, raw: bytes, model: type[BaseModel]) -> None:
 
 
 def _rejection(key: str, payload: bytes, timeout_s: float) -> Exception:
-    """The mapper's own error replies are ErrorReply JSON; anything else (Zenoh's own "Timeout"
-    reply when the queryable is too slow) means the mapper did not answer."""
+    """The mapper's own error replies are ErrorReply JSON (a rejected query, or with ``internal`` a
+    failure of the mapper's); anything else (Zenoh's own "Timeout" reply when the queryable is too
+    slow) means the mapper did not answer."""
     try:
         body = json.loads(payload)
     except ValueError:
         body = None
     if isinstance(body, dict) and "error" in body:
+        if body.get("internal") is True:
+            return MapperFailed(f"the mapper failed to answer '{key}': {body['error']}")
         return MapperRejected(str(body["error"]), body.get("field") or None)
     text = payload.decode("utf-8", "replace")
     return MapperUnavailable(f"the mapper did not answer '{key}' within {timeout_s:g} s ({text})")

@@ -366,13 +366,18 @@ def nav2_occupancy_map(
     return Nav2Image(_png_bytes(pixels[::-1], "L"), _yaml_text(fields, comment))
 
 
+MIN_SPEED_LIMIT_MPS = 1e-3
+"""Slowest speed limit a Nav2 speed filter is given, m/s (1 mm/s, standing still for a robot): the
+fastest limit / 100 is the mask multiplier, and a limit like 5e-324 made it 0."""
+
+
 def speed_mask_multiplier(speed_limits_mps: Mapping[str, float]) -> float:
     """Nav2 speed-filter multiplier (m/s per mask unit) so the fastest terrain maps to mask 100."""
     if not speed_limits_mps:
         raise ValueError("speed_limits_mps is empty")
-    bad = {k: v for k, v in speed_limits_mps.items() if not (math.isfinite(v) and v > 0)}
+    bad = {k: v for k, v in speed_limits_mps.items() if not (math.isfinite(v) and v >= MIN_SPEED_LIMIT_MPS)}
     if bad:
-        raise ValueError(f"speed limits must be finite and > 0 m/s: {bad}")
+        raise ValueError(f"speed limits must be finite and at least {MIN_SPEED_LIMIT_MPS:g} m/s: {bad}")
     return max(speed_limits_mps.values()) / 100.0
 
 
@@ -458,6 +463,11 @@ def nav2_bundle_zip(
 
 # ---------------------------------------------------------------------------------------------
 # Raster tiles.
+
+
+TILE_INDEX_LIMIT = 2**31
+"""Tile indices lie in [-2^31, 2^31): at every zoom that reaches past any map coordinate (a path point
+and its map-to-odom offset are each within 1e7 m), and the tile's bounds stay exact floats."""
 
 
 def tile_size_m(z: int) -> float:

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import msgspec
 import numpy as np
 
-from schemas.base import SCHEMA_VERSION
+from schemas.base import MAX_LABELS, SCHEMA_VERSION
 from schemas.map import (
     MAX_GRID_CELLS,
     MAX_REPLY_CELLS,
@@ -99,9 +99,18 @@ ObservationKey = tuple[str, str, int]
 
 @dataclass
 class BatchResult:
+    """What one batch changed. ``applied``: the observations that entered the map's run statistics
+    (and, all but the ``discarded`` ones, its cells). ``discarded``: applied ones dead-reckoned beyond
+    the drift limit, so placed in no cell. ``label_overflow``: observations refused because their
+    labels would take the map past `MAX_LABELS` terrains; like the applied ones they are marked in
+    ``progress`` and acknowledged, because re-sending cannot make them fit. ``labels_grew``: the
+    map's label list has new entries, to be stored."""
+
     applied: list[ObservationKey] = field(default_factory=list)
     duplicates: int = 0
     discarded: int = 0
+    label_overflow: int = 0
+    labels_grew: bool = False
     cells: set[CellIndex] = field(default_factory=set)
     groups: set[GroupKey] = field(default_factory=set)
     runs: set[str] = field(default_factory=set)
@@ -112,6 +121,8 @@ class BatchResult:
         self.applied += other.applied
         self.duplicates += other.duplicates
         self.discarded += other.discarded
+        self.label_overflow += other.label_overflow
+        self.labels_grew |= other.labels_grew
         self.cells |= other.cells
         self.groups |= other.groups
         self.runs |= other.runs
@@ -157,6 +168,8 @@ class MapState:
         result = BatchResult()
         fresh: list[TerrainObservation] = []
         progress = self.progress
+        known = self.grid.labels
+        taken: dict[str, None] = {}  # labels new to the map that this batch's accepted observations bring
         for obs in observations:
             key = (obs.robot_id, obs.run_id)
             prog = progress.get(key)
@@ -166,11 +179,16 @@ class MapState:
                 result.duplicates += 1
                 continue
             prog.add(obs.seq)
-            prog.observations += 1
             prog.last_applied_unix_s = now_unix_s
+            result.progress.add(key)
+            new = [label for label in obs.probabilities if label not in known and label not in taken]
+            if new and len(known) + len(taken) + len(new) > MAX_LABELS:
+                result.label_overflow += 1
+                continue
+            taken.update(dict.fromkeys(new))
+            prog.observations += 1
             fresh.append(obs)
         result.applied = [(obs.robot_id, obs.run_id, obs.seq) for obs in fresh]
-        result.progress = {(obs.robot_id, obs.run_id) for obs in fresh}
         by_group: dict[GroupKey, list[TerrainObservation]] = {}
         by_run: dict[str, list[TerrainObservation]] = {}
         for obs in fresh:
@@ -197,11 +215,13 @@ class MapState:
         kept = np.flatnonzero(weights > 0)
         result.discarded = len(fresh) - len(kept)
         fused = [fresh[k] for k in kept.tolist()]
+        labels_before = len(known)
         if fused:
             hit_obs, ix, iy = rasterise_paths(*map_frame_paths(fused), self.grid.resolution_m)
             result.cells.update(self.grid.fuse(
                 hit_obs, ix, iy, weights[kept], np.array([o.cr for o in fused]), [o.probabilities for o in fused],
                 [o.robot_id for o in fused], now_unix_s))
+        result.labels_grew = len(known) > labels_before
         return result
 
     # ---- answers to the queryables -------------------------------------------------------------

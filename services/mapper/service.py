@@ -25,7 +25,9 @@
   `ACK_REPEAT_S` for live robots, so an outbox that was cut off learns where to resume.
 - A commit that fails (disk full, file unwritable) is logged as an error, counted, and not
   acknowledged; the in-memory map is reloaded from the database, so it holds only what is stored
-  and the robots' outboxes re-send the rest. The next batch tries again.
+  and the robots' outboxes re-send the rest. The next batch tries again. A batch whose fusion
+  raises (a fault of the mapper's own: every observation in it passed validation) is handled the
+  same way, counted as ``internal_error``: the worker is never stopped by one batch.
 
 Why not Zenoh's advanced subscriber (history from the robots' publication caches, gap detection
 and recovery): the outboxes already give all of that, for longer outages than an in-memory cache
@@ -165,6 +167,9 @@ class MapperService:
             buckets=BATCH_SIZE_BUCKETS)
         self.store_failures = registry.counter("rollmap_mapper_store_failures_total",
                                                "Batches whose SQLite commit failed (not acknowledged)")
+        self.not_mapped = registry.counter(
+            "rollmap_mapper_not_mapped_total",
+            "Applied observations placed in no cell: dead-reckoned beyond the drift limit (in the run statistics)")
         self.store_error: str | None = None
         self._drift = drift
         self._declared: list = []
@@ -266,7 +271,7 @@ class MapperService:
                     self.apply_items(items)
                     settle_heap()
                 self._answer_queries()
-                if self._unpublished.applied and (stopping or time.monotonic() >= self._next_publish):
+                if self._unpublished.progress and (stopping or time.monotonic() >= self._next_publish):
                     self._publish_committed()
                 if time.monotonic() >= next_repeat:
                     self._repeat_acks()
@@ -289,7 +294,15 @@ class MapperService:
         self.pending = len(items)
         self.queue_depth.set(self.pending)
         observations = [obs for obs in (self.decode(k, p) for k, p in items) if obs is not None]
-        result = self.state.apply_batch(observations, time.time())
+        try:
+            result = self.state.apply_batch(observations, time.time())
+        except Exception:
+            log.exception("fusing a batch of %d observations failed; not stored, not acknowledged", len(observations))
+            self.rejected.inc(len(observations), reason="internal_error")
+            self._reload()
+            self.pending = 0
+            self.queue_depth.set(0)
+            return BatchResult()
         try:
             self.store.commit(self.state, result)
         except sqlite3.Error as exc:
@@ -306,7 +319,9 @@ class MapperService:
         if result.duplicates:
             self.rejected.inc(result.duplicates, reason="duplicate")
         if result.discarded:
-            self.rejected.inc(result.discarded, reason="drift_exceeded")
+            self.not_mapped.inc(result.discarded)
+        if result.label_overflow:
+            self.rejected.inc(result.label_overflow, reason="too_many_labels")
         self.applied.inc(len(result.applied))
         self.batch_seconds.observe(time.perf_counter() - t0)
         self.batch_observations.observe(len(items))
@@ -328,6 +343,10 @@ class MapperService:
         log.error("MAP NOT STORED: commit of %d observations to %s failed (%s); not acknowledged, the robots "
                   "keep them and re-send", len(result.applied), self.settings.db_path, self.store_error)
         self.store.reclaim()
+        self._reload()
+
+    def _reload(self) -> None:
+        """Replace the in-memory map with the stored one (after a batch that was not stored)."""
         self.state = self.store.load(self.settings.resolution_m, self._drift,
                                      tile_size_cells=self.settings.tile_size_cells)
 
@@ -381,7 +400,7 @@ class MapperService:
                     query.reply_err(ErrorReply(error=str(exc), field=exc.field).to_json_bytes())
                 except Exception as exc:  # a bad query must never take the mapper down
                     log.exception("query %s failed", query.selector)
-                    query.reply_err(ErrorReply(error=f"internal error: {exc}", field="").to_json_bytes())
+                    query.reply_err(ErrorReply(error=f"internal error: {exc}", internal=True).to_json_bytes())
         return on_query
 
     def _q_metrics(self, query: zenoh.Query) -> None:
@@ -441,6 +460,7 @@ class MapperService:
             uptime_s=time.monotonic() - self.started_monotonic, robots=robots,
             store_error=self.store_error,
             store_failures=int(sum(self.store_failures.values().values())),
+            not_mapped=int(sum(self.not_mapped.values().values())),
         )
 
 

@@ -8,7 +8,8 @@ below the stored one as a duplicate, and so loses nothing it stored and counts n
 Tables: ``meta(key, value)`` (resolution, tile size, prior, update_seq, applied count), ``cells``
 (one row per cell; evidence and robots as JSON), ``progress(robot_id, run_id, last_seq, ..., above)``
 (``above``: JSON intervals of seqs applied beyond the contiguous ``last_seq``),
-``run_groups(run_id, label, speed_bin, state JSON)``, ``runs(run_id, state JSON)``.
+``run_groups(run_id, label, speed_bin, state JSON)``, ``runs(run_id, state JSON)``. The map's label
+list (the order its ``label`` layer indexes) is ``meta`` row ``labels``, JSON.
 """
 
 from __future__ import annotations
@@ -89,6 +90,9 @@ class MapStore:
         state = MapState(grid, drift)
         state.update_seq = int(meta["update_seq"])
         state.observations_applied = int(meta["observations_applied"])
+        # the label list in its own order first: cell layers index into it, so a restart keeps them
+        # (a map stored before the list was kept gets its labels from the cells' evidence below)
+        grid.note_labels(json.loads(meta.get("labels", "[]")))
         for ix, iy, evidence, weight, cr_mean, cr_m2, count, last, robots in self.db.execute("SELECT * FROM cells"):
             cell = grid.cell(ix, iy)
             cell.evidence = json.loads(evidence)
@@ -107,7 +111,7 @@ class MapStore:
 
     def commit(self, state: MapState, batch: BatchResult) -> None:
         """Write everything ``batch`` changed in ``state``, in one transaction."""
-        if not batch.applied:
+        if not batch.progress:
             return
         get = state.grid.get
         cells = []
@@ -119,8 +123,9 @@ class MapStore:
                     for (r, run), p in ((k, state.progress[k]) for k in batch.progress)]
         groups = [(k[0], k[1], k[2], _json(state.groups[k].to_dict())) for k in batch.groups]
         runs = [(run, _json(state.runs[run].to_dict())) for run in batch.runs]
+        labels = _json(list(state.grid.labels)) if batch.labels_grew else None
         try:
-            self._write(cells, progress, groups, runs, state)
+            self._write(cells, progress, groups, runs, labels, state)
         except sqlite3.Error:
             if self.db.in_transaction:  # a failed COMMIT leaves the transaction open
                 self.db.rollback()
@@ -133,7 +138,7 @@ class MapStore:
         except sqlite3.Error:
             pass  # still no room: the next commit fails again and says so
 
-    def _write(self, cells, progress, groups, runs, state: MapState) -> None:
+    def _write(self, cells, progress, groups, runs, labels: str | None, state: MapState) -> None:
         with self.db:
             self.db.execute("BEGIN IMMEDIATE")
             self.db.executemany("INSERT OR REPLACE INTO cells VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)", cells)
@@ -143,3 +148,5 @@ class MapStore:
             self.db.executemany("INSERT OR REPLACE INTO runs VALUES (?, ?)", runs)
             self.db.executemany("UPDATE meta SET value = ? WHERE key = ?", [
                 (str(state.update_seq), "update_seq"), (str(state.observations_applied), "observations_applied")])
+            if labels is not None:
+                self.db.execute("INSERT OR REPLACE INTO meta VALUES ('labels', ?)", (labels,))

@@ -6,15 +6,20 @@ Zenoh session, let the real mapper fuse them, and read them back over HTTP.
 
 from __future__ import annotations
 
+import io
 import math
 
 import httpx
+import numpy as np
 import pytest
 import zenoh
+from PIL import Image
 
 from rollmap.supervisor import wait_until
 from schemas import keys
+from schemas.map import ErrorReply
 from schemas.robot import MapToOdom, Pose
+from services.mapper import export
 from services.mapper.synthetic import synthetic_observation
 from services.zenoh_config import client_config
 
@@ -150,3 +155,67 @@ def test_robots_online_from_liveliness_with_their_last_pose(api_server, zsession
     token.undeclare()
     gone = wait_until(lambda: not httpx.get(api_server + "/v1/robots/r7").json()["online"], timeout_s=10.0)
     assert gone, "r7 still online after its token was undeclared"
+
+
+def test_tile_indices_and_speed_limits_out_of_range_are_422(api_server):
+    """A tile index past any map coordinate and a speed limit that would make the Nav2 multiplier 0
+    are the client's errors, named, never a 500."""
+    huge = 10**309
+    for path, field in ((f"/v1/map/tiles/0/{huge}/0.png", "x"), (f"/v1/map/tiles/0/0/{-huge}.png", "y"),
+                        (f"/v1/map/tiles/5/{2**31}/0.png", "x"), ("/v1/map/export/nav2.zip?speeds=tar_road:5e-324", "speeds")):
+        resp = httpx.get(api_server + path)
+        assert resp.status_code == 422 and resp.json()["field"] == field, (path, resp.text)
+
+
+def test_the_mappers_internal_errors_are_502_not_the_clients(api_server, zsession):
+    """A mapper that fails on a valid query (``ErrorReply.internal``) is a 502 that says so; only its
+    rejections of a query are the client's 4xx. The faulty mapper here is a Zenoh queryable that
+    answers the way the mapper's query handler does when an answer raises."""
+    failing = ErrorReply(error="internal error: WheelAggregate std_torque_nm is inf", internal=True).to_json_bytes()
+    rejecting = ErrorReply(error="no run 'gone'", field="run_id").to_json_bytes()
+
+    def answer(query: zenoh.Query) -> None:
+        with query:
+            query.reply_err(rejecting if str(query.key_expr).endswith("/gone") else failing)
+
+    queryables = [zsession.declare_queryable(key, answer) for key in (keys.Q_META, keys.Q_RUN_WILDCARD)]
+    try:
+        for path in ("/v1/map", "/v1/runs/run-big/stats", "/v1/runs/run-big/stats.csv"):
+            resp = httpx.get(api_server + path)
+            assert resp.status_code == 502 and "failed" in resp.json()["error"] and "inf" in resp.json()["error"], path
+        assert httpx.get(api_server + "/readyz").status_code == 503
+        gone = httpx.get(api_server + "/v1/runs/gone/stats")
+        assert gone.status_code == 404 and gone.json() == {"error": "no run 'gone'", "field": "run_id"}
+    finally:
+        for queryable in queryables:
+            queryable.undeclare()
+
+
+def test_exports_of_a_map_wider_than_one_grid_query(mapper_service, api_server, zsession):
+    """Two robots 300 m apart on both axes make a 1201 x 1201-cell map at 0.25 m: more cells than one
+    grid query holds (MAX_GRID_CELLS = 1024^2), so the raster is fetched in blocks; every cell is in
+    the GeoJSON, in the tiles and in the Nav2 bundle."""
+    assert wait_until(lambda: httpx.get(api_server + "/readyz").status_code == 200), "mapper never ready"
+    for robot, label, origin in (("r1", "tar_road", (0.0, 0.0, 0.0)), ("r2", "sand", (300.0, 300.0, 0.0))):
+        obs = synthetic_observation(robot, RUN, 0, [(0.1, 0.1)], label=label, cr=0.02, map_to_odom=origin)
+        zsession.put(keys.robot_key(robot, "observation"), obs.to_json_bytes())
+    assert wait_until(lambda: httpx.get(api_server + "/v1/map").json()["cell_count"] == 2), "cells never mapped"
+    meta = httpx.get(api_server + "/v1/map").json()
+    res = meta["resolution_m"]
+    assert (meta["bbox"]["x1_m"] - meta["bbox"]["x0_m"]) / res == pytest.approx(1201)
+    geojson = httpx.get(api_server + "/v1/map/export.geojson", timeout=120.0)
+    assert geojson.status_code == 200, geojson.text
+    features = {f["properties"]["terrain"]: f for f in geojson.json()["features"]}
+    assert set(features) == {"tar_road", "sand"} and all(f["properties"]["cell_count"] == 1 for f in features.values())
+    for label, (x_m, y_m) in (("tar_road", (0.1, 0.1)), ("sand", (300.1, 300.1))):
+        (ring,) = features[label]["geometry"]["coordinates"]
+        xs, ys = [p[0] for p in ring], [p[1] for p in ring]
+        assert min(xs) < x_m < max(xs) and min(ys) < y_m < max(ys) and max(xs) - min(xs) == pytest.approx(res)
+        # zoom 8: 1 m tiles, 256 px of 4 mm over the 0.25 m cell; tile (x, y) covers x in [x ts, (x + 1) ts)
+        # and y in (-(y + 1) ts, -y ts]
+        ts = export.tile_size_m(8)
+        tile = httpx.get(api_server + f"/v1/map/tiles/8/{math.floor(x_m / ts)}/{math.floor(-y_m / ts)}.png", timeout=60.0)
+        alpha = np.asarray(Image.open(io.BytesIO(tile.content)))[..., 3]
+        assert tile.status_code == 200 and alpha.max() > 0, label
+    nav2 = httpx.get(api_server + "/v1/map/export/nav2.zip", timeout=60.0)
+    assert nav2.status_code == 200, nav2.text

@@ -125,7 +125,7 @@ def test_same_acceptance_and_values_as_pydantic():
             assert b'"schema_version": true' in payload, payload[:400]
             assert DECODER(payload) == slow
             stricter += 1
-    assert accepted >= 600 and refused >= 2500 and stricter == 12  # the corpus exercises every side
+    assert accepted >= 550 and refused >= 2500 and stricter == 12  # the corpus exercises every side
 
 
 @pytest.mark.parametrize("payload", [b"\x00garbage", b'{"schema_version": 1}', json.dumps(

@@ -64,12 +64,13 @@ def test_mapper_fuses_answers_queries_and_counts_rejects(zenoh_router, mapper_se
                                              cr=0.5).to_json_bytes())
         stats = _wait_applied(session, 6)
         deadline = time.monotonic() + 10
-        while sum(stats["rejected"].values()) < 5 and time.monotonic() < deadline:
+        while sum(stats["rejected"].values()) < 4 and time.monotonic() < deadline:
             stats = query_json(session, keys.Q_STATS)[1]
             time.sleep(0.1)
         assert stats["observations_applied"] == 6
-        assert stats["rejected"] == {"bad_json": 1, "schema": 1, "robot_mismatch": 1, "drift_exceeded": 1,
-                                     "duplicate": 1}
+        # the window beyond the drift limit is applied (run statistics) but placed in no cell: not a reject
+        assert stats["rejected"] == {"bad_json": 1, "schema": 1, "robot_mismatch": 1, "duplicate": 1}
+        assert stats["not_mapped"] == 1
         assert {r["robot_id"]: r["last_seq"] for r in stats["robots"]} == {"r1": {"run-a": 3}, "r2": {"run-b": 1}}
         metrics = parse_text(MapperClient(session, timeout_s=5.0).query_raw(keys.Q_METRICS).decode())
         # every sample taken in went through a batch: the 6 applied (the drift-discarded one among

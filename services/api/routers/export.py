@@ -27,10 +27,10 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, Response
 
 from schemas import keys
-from schemas.map import GridReply, MapMeta, RunStats
+from schemas.map import Bbox, GridReply, MapMeta, RunStats
 from services.api.deps import Link, get_link
 from services.api.errors import ApiError
-from services.api.mapper_client import MapperContractError, MapperRejected, MapperUnavailable
+from services.api.mapper_client import MapperContractError, MapperFailed, MapperRejected, MapperUnavailable
 from services.api.params import bbox_param, check_robot_id, check_run_id
 from services.mapper import export
 
@@ -145,38 +145,67 @@ class RasterCache:
     def _refresh(self, link: Link) -> None:
         try:
             self.current(link)
-        except (MapperUnavailable, MapperRejected, MapperContractError) as exc:
+        except (MapperUnavailable, MapperRejected, MapperFailed, MapperContractError, ApiError) as exc:
             log.warning("rebuilding the tile snapshot failed: %s", exc)
         finally:
             with self._lock:
                 self._building = False
 
 
-def _grid(link: Link, meta: MapMeta, layer: str) -> GridReply:
-    reply, _ = link.mapper.query(keys.Q_GRID, GridReply, {"bbox": bbox_param(meta.bbox), "layer": layer})
+RASTER_LAYERS = ("label", "confidence", "cr_mean")
+RASTER_BLOCK_CELLS = 512
+"""Edge of the square blocks, in cells, that the raster is fetched in: each grid query holds at most
+262,144 values whatever the map's size (one query over the whole map stopped at the mapper's
+`MAX_GRID_CELLS`, a map only 256 m across at 0.25 m)."""
+MAX_RASTER_CELLS = 2048 * 2048
+"""Most cells the raster holds: 512 m x 512 m at 0.25 m, its three float64 layers ~100 MB of the
+API's memory. A larger map gets a 409 that says so from the raster exports and tiles."""
+
+
+def _block(link: Link, layer: str, r: float, ix0: int, iy0: int, width: int, height: int) -> GridReply:
+    """``layer`` over cells ``ix0 .. ix0 + width - 1`` x ``iy0 .. iy0 + height - 1``; the box runs
+    between cell centres, so the mapper's floor to cell indices cannot land on a neighbour."""
+    box = Bbox(x0_m=(ix0 + 0.5) * r, y0_m=(iy0 + 0.5) * r, x1_m=(ix0 + width - 0.5) * r, y1_m=(iy0 + height - 0.5) * r)
+    reply, _ = link.mapper.query(keys.Q_GRID, GridReply, {"bbox": bbox_param(box), "layer": layer})
+    if (reply.width, reply.height, reply.resolution_m) != (width, height, r):
+        raise MapperContractError(f"the mapper's {layer} grid over cells ({ix0}, {iy0}) + {width}x{height} at "
+                                  f"{r} m is {reply.width}x{reply.height} at {reply.resolution_m} m")
     return reply
 
 
 def _fetch_raster(link: Link, meta: MapMeta) -> export.TerrainRaster | None:
-    """Label, confidence and C_r layers over the map's bbox as one TerrainRaster."""
+    """Label, confidence and C_r layers over the map's cells as one TerrainRaster, fetched in blocks
+    of `RASTER_BLOCK_CELLS`."""
     if meta.bbox is None or meta.cell_count == 0:
         return None
-    label, confidence, cr = (_grid(link, meta, layer) for layer in ("label", "confidence", "cr_mean"))
-    geometry = {(g.origin_x_m, g.origin_y_m, g.width, g.height, g.resolution_m) for g in (label, confidence, cr)}
-    if len(geometry) != 1:
-        raise MapperContractError(f"the mapper's label/confidence/cr_mean grids differ in geometry: {geometry}")
-    shape = (label.height, label.width)
-    labels = np.array(label.values, dtype=float).reshape(shape)
-    if np.nanmax(labels, initial=-1) >= len(label.labels):
+    r = meta.resolution_m
+    ix0, iy0 = round(meta.bbox.x0_m / r), round(meta.bbox.y0_m / r)
+    width, height = round(meta.bbox.x1_m / r) - ix0, round(meta.bbox.y1_m / r) - iy0
+    if width * height > MAX_RASTER_CELLS:
+        raise ApiError(409, f"the map covers {width}x{height} cells, more than the {MAX_RASTER_CELLS} that "
+                       "tiles and raster exports hold; ask /v1/map/grid or /v1/map/cells for a bbox", None)
+    layers = {layer: np.full((height, width), np.nan) for layer in RASTER_LAYERS}
+    names: tuple[str, ...] = ()
+    for by in range(0, height, RASTER_BLOCK_CELLS):
+        for bx in range(0, width, RASTER_BLOCK_CELLS):
+            w, h = min(RASTER_BLOCK_CELLS, width - bx), min(RASTER_BLOCK_CELLS, height - by)
+            for layer, values in layers.items():
+                reply = _block(link, layer, r, ix0 + bx, iy0 + by, w, h)
+                values[by:by + h, bx:bx + w] = np.array(reply.values, dtype=float).reshape(h, w)
+                if reply.labels[:len(names)] != names[:len(reply.labels)]:
+                    raise MapperContractError(f"the mapper's label lists differ: {reply.labels} and {names}")
+                names = max(names, tuple(reply.labels), key=len)  # the list only grows, at its end
+    labels = layers["label"]
+    if np.nanmax(labels, initial=-1) >= len(names):
         raise MapperContractError("the mapper's label grid indexes past its labels list")
     return export.TerrainRaster(
-        origin_x_m=label.origin_x_m,
-        origin_y_m=label.origin_y_m,
-        resolution_m=label.resolution_m,
-        terrain_names=tuple(label.labels),
+        origin_x_m=ix0 * r,
+        origin_y_m=iy0 * r,
+        resolution_m=r,
+        terrain_names=names,
         labels=np.where(np.isnan(labels), export.NO_DATA, labels).astype(np.int64),
-        confidence=np.array(confidence.values, dtype=float).reshape(shape),
-        cr=np.array(cr.values, dtype=float).reshape(shape),
+        confidence=layers["confidence"],
+        cr=layers["cr_mean"],
         frame_id=meta.frame_id,
     )
 
@@ -221,6 +250,9 @@ async def get_tile(
         raise ApiError(422, f"layer '{layer}' is not one of {', '.join(export.TILE_LAYERS)}", "layer")
     if not export.MIN_TILE_ZOOM <= z <= export.MAX_TILE_ZOOM:
         raise ApiError(422, f"zoom {z} is outside [{export.MIN_TILE_ZOOM}, {export.MAX_TILE_ZOOM}]", "z")
+    for name, index in (("x", x), ("y", y)):
+        if not -export.TILE_INDEX_LIMIT <= index < export.TILE_INDEX_LIMIT:
+            raise ApiError(422, f"tile {name} {index} is outside [-2^31, 2^31)", name)
     cache = _cache(request)
     link: Link = request.app.state.link
     hit = cache.cached_tile(link, layer, z, x, y)
@@ -265,8 +297,9 @@ def parse_speed_table(text: str | None) -> dict[str, float]:
             speed = float(value)
         except ValueError:
             speed = math.nan
-        if not sep or not name or not (math.isfinite(speed) and speed > 0):
-            raise ApiError(422, f"speeds entry '{entry}' is not name:metres_per_second with a speed > 0", "speeds")
+        if not sep or not name or not (math.isfinite(speed) and speed >= export.MIN_SPEED_LIMIT_MPS):
+            raise ApiError(422, f"speeds entry '{entry}' is not name:metres_per_second with a speed of at least "
+                           f"{export.MIN_SPEED_LIMIT_MPS:g} m/s", "speeds")
         table[name] = speed
     if not table:
         raise ApiError(422, "speeds is empty", "speeds")

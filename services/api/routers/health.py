@@ -7,7 +7,7 @@ from fastapi.responses import JSONResponse
 
 from schemas import keys
 from services.api.deps import Link, get_link
-from services.api.mapper_client import MapperRejected, MapperUnavailable
+from services.api.mapper_client import MapperFailed, MapperRejected, MapperUnavailable
 
 router = APIRouter(tags=["health"])
 
@@ -23,6 +23,6 @@ def readyz(link: Link = Depends(get_link)) -> JSONResponse:
         return JSONResponse(status_code=503, content={"error": "zenoh session closed", "field": None})
     try:
         link.mapper.query_raw(keys.Q_META)
-    except (MapperUnavailable, MapperRejected) as exc:
+    except (MapperUnavailable, MapperRejected, MapperFailed) as exc:
         return JSONResponse(status_code=503, content={"error": str(exc), "field": None})
     return JSONResponse(content={"status": "ready"})

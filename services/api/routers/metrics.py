@@ -27,7 +27,7 @@ from fastapi.responses import PlainTextResponse
 from schemas import keys
 from schemas.map import FleetStats
 from services.api.deps import Link, get_link
-from services.api.mapper_client import MapperContractError, MapperRejected, MapperUnavailable
+from services.api.mapper_client import MapperContractError, MapperFailed, MapperRejected, MapperUnavailable
 from services.metrics import PROMETHEUS_CONTENT_TYPE, REGISTRY
 
 router = APIRouter(tags=["metrics"])
@@ -118,7 +118,7 @@ def fleet_lines(link: Link, viewers: int) -> tuple[list[str], bool]:
     _gauge(lines, "rollmap_api_stream_viewers", "Connected /v1/stream WebSockets", [({}, float(viewers))])
     try:
         stats, _ = link.mapper.query(keys.Q_STATS, FleetStats)
-    except (MapperUnavailable, MapperRejected, MapperContractError):
+    except (MapperUnavailable, MapperRejected, MapperFailed, MapperContractError):
         _gauge(lines, "rollmap_mapper_up", "1 when the mapper answered its stats query", [({}, 0.0)])
         return lines, False
     now_unix = time.time()
@@ -143,7 +143,7 @@ def mapper_registry_text(link: Link) -> str:
     """The mapper's own registry rendering, or "" when it does not answer ``rollmap/map/q/metrics``."""
     try:
         return link.mapper.query_raw(keys.Q_METRICS).decode("utf-8", "replace")
-    except (MapperUnavailable, MapperRejected):
+    except (MapperUnavailable, MapperRejected, MapperFailed):
         return ""
 
 

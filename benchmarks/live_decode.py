@@ -29,7 +29,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from estimator_throughput import tour  # noqa: E402
 from services.estimator.live import Discontinuity, LiveLogDecoder  # noqa: E402
 from services.estimator.logio import iter_log_chunks, write_log  # noqa: E402
-from services.estimator.pipeline import encoder_jump_limit  # noqa: E402
+from services.estimator.pipeline import current_ref_limit_a, encoder_jump_limit  # noqa: E402
 from services.estimator.profile import load_profile  # noqa: E402
 from services.estimator.twin import simulate  # noqa: E402
 
@@ -47,7 +47,8 @@ def pieces_of(data: bytes, header_bytes: int, row_bytes: list[int]) -> list[byte
 
 
 def time_live(profile, pieces: list[bytes]) -> tuple[float, int]:
-    decoder = LiveLogDecoder("bench", profile.timing.sample_period_s, encoder_jump_limit(profile))
+    decoder = LiveLogDecoder("bench", profile.timing.sample_period_s, encoder_jump_limit(profile),
+                             current_ref_limit_a(profile))
     rows = 0
     t0 = time.perf_counter()
     for piece in pieces:
@@ -62,7 +63,8 @@ def time_live(profile, pieces: list[bytes]) -> tuple[float, int]:
 def time_replay(profile, path: Path, chunk: int) -> tuple[float, int]:
     t0 = time.perf_counter()
     rows = sum(len(part) for part in iter_log_chunks(path, chunk, sample_period_s=profile.timing.sample_period_s,
-                                                     max_counts_per_sample=encoder_jump_limit(profile)))
+                                                     max_counts_per_sample=encoder_jump_limit(profile),
+                                                     max_current_a=current_ref_limit_a(profile)))
     return time.perf_counter() - t0, rows
 
 

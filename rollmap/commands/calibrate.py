@@ -52,11 +52,11 @@ def _steady_windows(paths: list[Path], profile, desc: str, window_config=None) -
     from tqdm import tqdm
 
     from services.estimator.logio import read_log
-    from services.estimator.pipeline import WindowConfig, estimate_log
+    from services.estimator.pipeline import WindowConfig, current_ref_limit_a, estimate_log
 
     windows = []
     for path in tqdm(paths, desc=desc, unit="log", file=sys.stderr, disable=None):
-        log = read_log(path, sample_period_s=profile.timing.sample_period_s)
+        log = read_log(path, sample_period_s=profile.timing.sample_period_s, max_current_a=current_ref_limit_a(profile))
         windows.extend(estimate_log(profile, log, window_config=window_config or WindowConfig()).windows)
     return windows
 

@@ -98,7 +98,7 @@ def build_source(args, profile, stop):
 
     from services.estimator.fleet_missions import lawnmower_mission, random_mission, world_bounds
     from services.estimator.live import LiveInput, LiveLogDecoder, live_chunks, reject_counter
-    from services.estimator.pipeline import encoder_jump_limit
+    from services.estimator.pipeline import current_ref_limit_a, encoder_jump_limit
     from services.estimator.service import replay_chunks, sim_chunks
     from services.estimator.twin import Twin, load_mission, load_terrains, load_world, uniform_world
 
@@ -108,7 +108,7 @@ def build_source(args, profile, stop):
             raise ValueError("--source live needs --live-input SPEC ('-', a path or tcp:HOST:PORT)")
         live_input = LiveInput(args.live_input)
         decoder = LiveLogDecoder(live_input.name, profile.timing.sample_period_s, encoder_jump_limit(profile),
-                                 on_reject=reject_counter(args.robot_id))
+                                 current_ref_limit_a(profile), on_reject=reject_counter(args.robot_id))
         return (live_chunks(live_input, decoder, chunk_samples, stop), args.start_pose or (0.0, 0.0, 0.0),
                 f"live {live_input.name}")
     if args.source == "replay":

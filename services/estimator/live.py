@@ -10,13 +10,16 @@ Two layers, as elsewhere:
 
 - ``LiveLogDecoder`` (no I/O): bytes in any pieces -> rows of good samples and `Discontinuity`
   markers. A live link can garble what a log file would not, so a bad row does not end the run as
-  it ends a replay: a row that does not parse (wrong field count, not a number, not finite, an
-  empty line) is dropped and reported by reason and line (``on_reject``). A header that is not the
-  robot log's is the wrong stream altogether and raises ``LogFormatError``.
+  it ends a replay: a row that does not parse (wrong field count, not a number, not finite, a
+  current reference beyond the plausible, an empty line) is dropped and reported by reason and
+  line (``on_reject``). A header that is not the robot log's is the wrong stream altogether and
+  raises ``LogFormatError``.
 - ``live_chunks`` (the shell): opens the input, reads whatever has arrived (``select`` with a short
   timeout, so a stop request is seen while the link is silent), and yields chunks of at most
   ``chunk_samples`` rows; a chunk goes out early once its first row has waited ``flush_s``, so a
-  slow link still reaches the estimator promptly.
+  slow link still reaches the estimator promptly. A link that is reset or fails with an I/O
+  error (a TCP reset, a USB serial device unplugged) ends the stream as a close does: the rows
+  before it are estimated and the run finishes normally.
 
 Why discontinuities are markers and not errors: the observers' discretisation needs every sample
 one period apart (``pipeline.PERIOD_TOLERANCE_FRAC``), so a dropped row, a clock that restarted or
@@ -28,6 +31,7 @@ the gap, which the cumulative encoder counts still tell when their jump is physi
 
 from __future__ import annotations
 
+import errno
 import io
 import logging
 import math
@@ -55,10 +59,12 @@ from services.estimator.logio import (
     CsvRowError,
     LogFormatError,
     check_csv_header,
+    negative_time_detail,
     parse_csv_row,
     read_rmlog_header,
     rows_to_log,
 )
+from services.estimator.odometry import increment_exceeds
 from services.estimator.pipeline import PERIOD_TOLERANCE_FRAC
 from services.metrics import REGISTRY
 
@@ -79,6 +85,9 @@ REJECTS_LOGGED = 20
 """Dropped rows logged one by one; after these, every `REJECTS_LOG_EVERY`-th (a noisy line at
 2 kHz must not flood the log; the counter has them all)."""
 REJECTS_LOG_EVERY = 1000
+LINK_LOST_ERRNOS = frozenset({errno.ECONNRESET, errno.ECONNABORTED, errno.ETIMEDOUT, errno.EIO})
+"""Read errors that mean the link is gone (a TCP reset or timeout, a serial device unplugged):
+the end of the stream, not a failure of the run."""
 
 ROWS_REJECTED = REGISTRY.counter("rollmap_robot_input_rows_rejected_total",
                                  "Rows of a live input dropped because they did not parse, by reason")
@@ -86,16 +95,19 @@ ROWS_REJECTED = REGISTRY.counter("rollmap_robot_input_rows_rejected_total",
 
 @dataclass(frozen=True)
 class Discontinuity:
-    """Continuity broke between two good samples at ``before_s`` and ``after_s`` (robot clock, s).
+    """Continuity broke between two good samples at ``before_s`` and ``after_s`` (robot clock, s);
+    ``at`` is where the second one is in the stream (``line N`` of CSV, ``row N`` of .rmlog).
 
     ``reason``: ``samples_lost`` (the step is a whole number of periods: rows were lost on the
-    link), ``time_step`` (a step that is no whole number of periods), ``time_not_increasing`` (the
-    robot's clock restarted, or rows came out of order) or ``encoder_jump`` (an increment no wheel
-    can make in the time between). ``travel_counts`` is the encoder increment (left, right) across
-    the gap when it is physically possible in that time, else None (counters reset, or unknown).
+    link), ``time_step`` (a step that is no whole number of periods, or too large to count them),
+    ``time_not_increasing`` (the robot's clock restarted, or rows came out of order) or
+    ``encoder_jump`` (an increment no wheel can make in the time between). ``travel_counts`` is the
+    encoder increment (left, right) across the gap when it is physically possible in that time,
+    else None (counters reset, or unknown).
     """
 
     reason: str
+    at: str
     before_s: float
     after_s: float
     lost_samples: int
@@ -104,7 +116,7 @@ class Discontinuity:
     def describe(self) -> str:
         lost = f", {self.lost_samples} samples lost" if self.lost_samples else ""
         travel = "" if self.travel_counts is not None else ", travel across it unknown"
-        return f"{self.reason} between t={self.before_s:.6f} s and t={self.after_s:.6f} s{lost}{travel}"
+        return f"{self.reason} at {self.at}, between t={self.before_s!r} s and t={self.after_s!r} s{lost}{travel}"
 
 
 class LiveLogDecoder:
@@ -113,21 +125,26 @@ class LiveLogDecoder:
     ``push(data)`` returns, in stream order, structured row arrays of ``logio.ROW_DTYPE`` (each one
     continuous: samples one period apart, plausible encoder increments, across pushes too) and
     `Discontinuity` markers between them. ``finish()`` does the same for a last line without its
-    newline when the stream ends. ``rejected`` counts dropped rows by reason.
+    newline when the stream ends. ``rejected`` counts dropped rows by reason, one per row.
+    ``max_counts_per_sample`` and ``max_current_a`` are the estimator's own input limits
+    (``pipeline.encoder_jump_limit``, ``pipeline.current_ref_limit_a``): a row the estimator would
+    refuse must not reach it, since a refused chunk ends the run.
     """
 
-    def __init__(self, source: str, sample_period_s: float, max_counts_per_sample: int,
+    def __init__(self, source: str, sample_period_s: float, max_counts_per_sample: int, max_current_a: float,
                  on_reject: RejectHandler | None = None) -> None:
-        if not sample_period_s > 0 or max_counts_per_sample < 1:
-            raise ValueError("sample_period_s must be > 0 and max_counts_per_sample >= 1")
+        if not sample_period_s > 0 or max_counts_per_sample < 1 or not max_current_a > 0:
+            raise ValueError("sample_period_s and max_current_a must be > 0 and max_counts_per_sample >= 1")
         self.source = source
         self.sample_period_s = sample_period_s
         self.max_counts_per_sample = max_counts_per_sample
+        self.max_current_a = max_current_a
         self.on_reject = on_reject
         self.rejected: Counter[str] = Counter()
         self._buffer = bytearray()
         self._format: str | None = None  # "csv" | "rmlog" once the header has been read
         self._line_no = 1  # CSV: the line number of the next complete line
+        self._dropping_line = False  # CSV: the rest of an over-long line, already rejected, is skipped
         self._row_no = 0  # rmlog: rows read so far
         self._last_time: float | None = None
         self._last_counts: np.ndarray | None = None
@@ -136,8 +153,7 @@ class LiveLogDecoder:
         self._buffer += data
         if self._format is None and not self._read_header(final=False):
             return []
-        rows = self._csv_rows(final=False) if self._format == "csv" else self._rmlog_rows()
-        return self._split(rows)
+        return self._split(*(self._csv_rows(final=False) if self._format == "csv" else self._rmlog_rows()))
 
     def finish(self) -> list[np.ndarray | Discontinuity]:
         """End of stream: the last CSV line even without a newline; a cut binary row is dropped."""
@@ -146,7 +162,7 @@ class LiveLogDecoder:
                 raise LogFormatError(f"{self.source}: line 1: the stream ended before the header '{CSV_HEADER}'")
             self._read_header(final=True)
         if self._format == "csv":
-            return self._split(self._csv_rows(final=True))
+            return self._split(*self._csv_rows(final=True))
         if self._buffer:
             self._reject("truncated_row", f"row {self._row_no + 1}: the stream ended {len(self._buffer)} bytes "
                          f"into a {ROW_DTYPE.itemsize}-byte row")
@@ -189,26 +205,37 @@ class LiveLogDecoder:
         if self.on_reject is not None:
             self.on_reject(reason, f"{self.source}: {where_and_what}")
 
-    def _csv_rows(self, final: bool) -> np.ndarray:
+    def _csv_rows(self, final: bool) -> tuple[np.ndarray, np.ndarray]:
+        """The good rows of the complete lines buffered, and their line numbers."""
         buf = self._buffer
+        if self._dropping_line:
+            end = buf.find(b"\n")
+            if end < 0:
+                buf.clear()
+                return np.empty(0, ROW_DTYPE), np.empty(0, np.int64)
+            del buf[:end + 1]
+            self._line_no += 1
+            self._dropping_line = False
         end = len(buf) if final else buf.rfind(b"\n") + 1
         if end <= 0:
             if len(buf) > MAX_LINE_BYTES:
                 self._reject("line_too_long", f"line {self._line_no}: more than {MAX_LINE_BYTES} bytes without "
                              "a newline, dropped")
                 buf.clear()
-            return np.empty(0, ROW_DTYPE)
+                self._dropping_line = True
+            return np.empty(0, ROW_DTYPE), np.empty(0, np.int64)
         lines = bytes(buf[:end]).split(b"\n")
         del buf[:end]
         if lines and lines[-1] == b"":
             lines.pop()  # the piece ended with a newline
-        parsed = []
+        parsed, line_nos = [], []
         for line in lines:
             row = self._parse_csv_line(line.rstrip(b"\r"))
             if row is not None:
                 parsed.append(row)
+                line_nos.append(self._line_no)
             self._line_no += 1
-        return np.array(parsed, dtype=ROW_DTYPE)
+        return np.array(parsed, dtype=ROW_DTYPE), np.array(line_nos, dtype=np.int64)
 
     def _parse_csv_line(self, line: bytes) -> tuple | None:
         where = f"line {self._line_no}"
@@ -224,23 +251,44 @@ class LiveLogDecoder:
             if not math.isfinite(value):
                 self._reject("not_finite", f"{where}, column '{name}': value {value} is not finite")
                 return None
+        if values[0] < 0:
+            self._reject("negative_time", f"{where}, column 'time_s': {negative_time_detail(values[0])}")
+            return None
+        for name, value in zip(CSV_COLUMNS[1:3], values[1:3]):
+            if abs(value) > self.max_current_a:
+                self._reject("current_out_of_range", f"{where}, column '{name}': {self._current_detail(value)}")
+                return None
         return values
 
-    def _rmlog_rows(self) -> np.ndarray:
+    def _current_detail(self, value: float) -> str:
+        return f"current reference {value!r} A is beyond the plausible magnitude of {self.max_current_a:g} A"
+
+    def _rmlog_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """The good whole rows buffered, and their 1-based row numbers."""
         n = len(self._buffer) // ROW_DTYPE.itemsize
         rows = np.frombuffer(bytes(self._buffer[:n * ROW_DTYPE.itemsize]), dtype=ROW_DTYPE)
         del self._buffer[:n * ROW_DTYPE.itemsize]
         first = self._row_no
         self._row_no += n
-        finite = np.isfinite(rows["time_s"]) & np.isfinite(rows["current_ref_left_a"]) \
-            & np.isfinite(rows["current_ref_right_a"])
-        for i in np.flatnonzero(~finite).tolist():
-            self._reject("not_finite", f"row {first + i + 1}: a value is not finite")
-        return rows[finite]
+        currents = ("current_ref_left_a", "current_ref_right_a")
+        finite = np.isfinite(rows["time_s"]) & np.isfinite(rows[currents[0]]) & np.isfinite(rows[currents[1]])
+        plausible = (np.abs(rows[currents[0]]) <= self.max_current_a) & (np.abs(rows[currents[1]]) <= self.max_current_a)
+        good = finite & plausible & (rows["time_s"] >= 0)  # NaN is never within the bound
+        for i in np.flatnonzero(~good).tolist():
+            if not finite[i]:
+                self._reject("not_finite", f"row {first + i + 1}: a value is not finite")
+            elif rows["time_s"][i] < 0:
+                self._reject("negative_time", f"row {first + i + 1}, column 'time_s': "
+                             f"{negative_time_detail(float(rows['time_s'][i]))}")
+            else:
+                name = next(c for c in currents if abs(rows[c][i]) > self.max_current_a)
+                self._reject("current_out_of_range",
+                             f"row {first + i + 1}, column '{name}': {self._current_detail(float(rows[name][i]))}")
+        return rows[good], first + 1 + np.flatnonzero(good)
 
-    def _split(self, rows: np.ndarray) -> list[np.ndarray | Discontinuity]:
-        """Cut ``rows`` where continuity with the sample before breaks (the last good sample of
-        earlier pushes included)."""
+    def _split(self, rows: np.ndarray, positions: np.ndarray) -> list[np.ndarray | Discontinuity]:
+        """Cut ``rows`` (at CSV lines or .rmlog rows ``positions``) where continuity with the sample
+        before breaks (the last good sample of earlier pushes included)."""
         if not len(rows):
             return []
         times = rows["time_s"]
@@ -248,27 +296,35 @@ class LiveLogDecoder:
         prev_t = np.concatenate([[np.nan if self._last_time is None else self._last_time], times[:-1]])
         prev_c = np.vstack([counts[:1] if self._last_counts is None else self._last_counts[None, :], counts[:-1]])
         period = self.sample_period_s
-        dt = times - prev_t
-        steps = np.rint(dt / period)
-        jump = np.abs(counts - prev_c).max(axis=1)
+        with np.errstate(over="ignore"):  # finite times far apart: an infinite step, a break like any other
+            dt = times - prev_t
+        jumped = increment_exceeds(counts, prev_c, self.max_counts_per_sample).any(axis=1)
         on_period = np.abs(dt - period) <= PERIOD_TOLERANCE_FRAC * period
-        breaks = np.flatnonzero(~np.isnan(prev_t) & (~on_period | (jump > self.max_counts_per_sample)))
+        breaks = np.flatnonzero(~np.isnan(prev_t) & (~on_period | jumped))
+        unit = "line" if self._format == "csv" else "row"
         out: list[np.ndarray | Discontinuity] = []
         start = 0
         for i in breaks.tolist():
             if i > start:
                 out.append(rows[start:i])
-            out.append(self._discontinuity(prev_t[i], times[i], dt[i], int(steps[i]), counts[i] - prev_c[i]))
+            out.append(self._discontinuity(f"{unit} {positions[i]}", float(prev_t[i]), float(times[i]),
+                                           prev_c[i].tolist(), counts[i].tolist()))
             start = i
         out.append(rows[start:])
         self._last_time = float(times[-1])
         self._last_counts = counts[-1].copy()
         return out
 
-    def _discontinuity(self, before_s, after_s, dt_s, steps, travel) -> Discontinuity:
+    def _discontinuity(self, at: str, before_s: float, after_s: float, before_counts: list[int],
+                       after_counts: list[int]) -> Discontinuity:
+        """Python floats and ints throughout: a step of 1e306 s is an infinite number of periods,
+        and a counter that wrapped has a travel no int64 holds."""
         period = self.sample_period_s
-        possible = int(self.max_counts_per_sample * max(steps, 1))
-        plausible = bool(dt_s > 0 and np.abs(travel).max() <= possible)
+        dt_s = after_s - before_s
+        periods = dt_s / period
+        steps = round(periods) if math.isfinite(periods) else 0
+        travel = [a - b for a, b in zip(after_counts, before_counts)]
+        plausible = dt_s > 0 and max(map(abs, travel)) <= self.max_counts_per_sample * max(periods, 1.0)
         if not dt_s > 0:
             reason = "time_not_increasing"
         elif steps >= 2 and abs(dt_s - steps * period) <= PERIOD_TOLERANCE_FRAC * period:
@@ -278,9 +334,9 @@ class LiveLogDecoder:
         else:
             reason = "encoder_jump"
         return Discontinuity(
-            reason=reason, before_s=float(before_s), after_s=float(after_s),
+            reason=reason, at=at, before_s=before_s, after_s=after_s,
             lost_samples=steps - 1 if reason == "samples_lost" else 0,
-            travel_counts=(int(travel[0]), int(travel[1])) if plausible else None,
+            travel_counts=(travel[0], travel[1]) if plausible else None,
         )
 
 
@@ -323,7 +379,8 @@ class LiveInput:
             self.name, self.fd, self._close = spec, fd, lambda: os.close(fd)
 
     def read(self, timeout_s: float) -> bytes | None:
-        """What has arrived within ``timeout_s``: bytes, b"" at the end of the stream, or None."""
+        """What has arrived within ``timeout_s``: bytes, b"" at the end of the stream (also when
+        the link is lost, ``LINK_LOST_ERRNOS``), or None."""
         ready, _, _ = select.select([self.fd], [], [], timeout_s)
         if not ready:
             return None
@@ -331,6 +388,12 @@ class LiveInput:
             return os.read(self.fd, READ_BYTES)
         except BlockingIOError:  # a socket with a timeout is non-blocking underneath
             return None
+        except OSError as exc:
+            if exc.errno not in LINK_LOST_ERRNOS:
+                raise
+            log.warning("live input %s: the link was reset (%s); ending the stream there", self.name,
+                        exc.strerror or exc)
+            return b""
 
     def close(self) -> None:
         self._close()

@@ -35,12 +35,15 @@ from __future__ import annotations
 
 import io
 import math
+import re
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from services.estimator.odometry import increment_exceeds
 
 CSV_COLUMNS = (
     "time_s",
@@ -66,6 +69,9 @@ ROW_DTYPE = np.dtype(
     ]
 )
 RMLOG_HEADER_SIZE = _FIXED_HEADER.size + _FIELD_ENTRY.size * len(ROW_DTYPE.names)
+_COUNT_MIN, _COUNT_MAX = int(np.iinfo(np.int64).min), int(np.iinfo(np.int64).max)
+_UNDECODABLE = re.compile("[\udc80-\udcff]")
+"""A byte that is not UTF-8, as ``errors="surrogateescape"`` decodes it (U+DC80 + the byte)."""
 
 # Sample-to-sample time step tolerance against the profile's period (clock jitter).
 PERIOD_TOLERANCE_FRAC = 0.01
@@ -126,27 +132,43 @@ def rows_to_log(rows: np.ndarray, source: str) -> RobotLog:
     )
 
 
+def negative_time_detail(time_s: float) -> str:
+    """Why a negative robot time is refused: every message the robot publishes carries ``time_s >= 0``
+    (``schemas.robot``), so such a row could only end the run later, when its first message is built."""
+    return f"time {time_s!r} s is negative: robot time starts at 0 s"
+
+
 class _Checker:
     """Semantic checks over consecutive chunks, carrying the last row across chunk edges."""
 
-    def __init__(self, path: Path, sample_period_s: float | None, max_counts_per_sample: int | None):
+    def __init__(self, path: Path, sample_period_s: float | None, max_counts_per_sample: int | None,
+                 max_current_a: float | None):
         self.path = path
         self.sample_period_s = sample_period_s
         self.max_counts = max_counts_per_sample
+        self.max_current_a = max_current_a
         self.last_time: float | None = None
         self.last_counts: np.ndarray | None = None
 
     def check(self, log: RobotLog, locate) -> None:
         """``locate(i)`` turns a row index within this chunk into "line N" text."""
-        for name, column in (
-            ("time_s", log.time_s),
-            ("current_ref_left_a", log.current_ref_a[:, 0]),
-            ("current_ref_right_a", log.current_ref_a[:, 1]),
-        ):
+        currents = (("current_ref_left_a", log.current_ref_a[:, 0]), ("current_ref_right_a", log.current_ref_a[:, 1]))
+        for name, column in (("time_s", log.time_s), *currents):
             bad = ~np.isfinite(column)
             if bad.any():
                 i = int(np.argmax(bad))
                 raise LogFormatError(f"{self.path}: {locate(i)}, column '{name}': value {column[i]} is not finite")
+        negative = log.time_s < 0
+        if negative.any():
+            i = int(np.argmax(negative))
+            raise LogFormatError(f"{self.path}: {locate(i)}, column 'time_s': {negative_time_detail(float(log.time_s[i]))}")
+        if self.max_current_a is not None:
+            for name, column in currents:
+                bad = np.abs(column) > self.max_current_a
+                if bad.any():
+                    i = int(np.argmax(bad))
+                    raise LogFormatError(f"{self.path}: {locate(i)}, column '{name}': current reference "
+                                         f"{float(column[i])!r} A is beyond the plausible magnitude of {self.max_current_a:g} A")
         if len(log) == 0:
             return
         times = log.time_s if self.last_time is None else np.concatenate([[self.last_time], log.time_s])
@@ -156,29 +178,30 @@ class _Checker:
         if bad.any():
             i = int(np.argmax(bad)) + 1 - offset
             raise LogFormatError(
-                f"{self.path}: {locate(i)}, column 'time_s': time {times[i + offset]!r} s is not after "
-                f"the previous sample's {times[i + offset - 1]!r} s (time must strictly increase)"
+                f"{self.path}: {locate(i)}, column 'time_s': time {float(times[i + offset])!r} s is not after "
+                f"the previous sample's {float(times[i + offset - 1])!r} s (time must strictly increase)"
             )
         if self.sample_period_s is not None and dt.size:
             bad = np.abs(dt - self.sample_period_s) > PERIOD_TOLERANCE_FRAC * self.sample_period_s
             if bad.any():
                 j = int(np.argmax(bad))
                 raise LogFormatError(
-                    f"{self.path}: {locate(j + 1 - offset)}, column 'time_s': time step {dt[j]!r} s differs "
+                    f"{self.path}: {locate(j + 1 - offset)}, column 'time_s': time step {float(dt[j])!r} s differs "
                     f"from the profile's sample period {self.sample_period_s!r} s"
                 )
         if self.max_counts is not None:
             counts = log.encoder_counts
             if self.last_counts is not None:
                 counts = np.vstack([self.last_counts[None, :], counts])
-            jumps = np.abs(np.diff(counts, axis=0))
+            too_far = increment_exceeds(counts[1:], counts[:-1], self.max_counts)
             for w, name in enumerate(("encoder_left_counts", "encoder_right_counts")):
-                bad = jumps[:, w] > self.max_counts
+                bad = too_far[:, w]
                 if bad.any():
                     j = int(np.argmax(bad))
+                    jump = abs(int(counts[j + 1, w]) - int(counts[j, w]))
                     raise LogFormatError(
                         f"{self.path}: {locate(j + 1 - offset)}, column '{name}': encoder jumped by "
-                        f"{int(jumps[j, w])} counts in one sample, more than the possible {self.max_counts}"
+                        f"{jump} counts in one sample, more than the possible {self.max_counts}"
                     )
         self.last_time = float(log.time_s[-1])
         self.last_counts = log.encoder_counts[-1].copy()
@@ -200,26 +223,49 @@ class CsvRowError(ValueError):
 
 
 def parse_csv_row(line: str) -> tuple[float, float, float, int, int]:
-    """One CSV data row as values in ``CSV_COLUMNS`` order; `CsvRowError` says what is wrong."""
+    """One CSV data row as values in ``CSV_COLUMNS`` order; `CsvRowError` says what is wrong.
+
+    The definition of a valid row, for replay and live input alike. Python's ``int``/``float``
+    also take digit-group underscores (``1_0``) and non-ASCII digits (``\u0662``), which a
+    microcontroller never prints and ``numpy.loadtxt`` (the replay's fast path) refuses, so they
+    are refused here too; a count must fit the int64 every reader stores it in."""
     fields = line.split(",")
     if len(fields) != len(CSV_COLUMNS):
         raise CsvRowError("field_count", f": expected {len(CSV_COLUMNS)} comma-separated fields "
                           f"({CSV_HEADER}), found {len(fields)}")
-    values = []
-    for name, text in zip(CSV_COLUMNS, fields):
-        text = text.strip()
+    return tuple(_csv_value(name, text.strip()) for name, text in zip(CSV_COLUMNS, fields))  # type: ignore[return-value]
+
+
+def _csv_value(name: str, text: str) -> float | int:
+    is_count = name.endswith("_counts")
+    kind = "an integer count" if is_count else "a number"
+    if text.isascii() and "_" not in text:
         try:
-            values.append(int(text) if name.endswith("_counts") else float(text))
+            value = int(text) if is_count else float(text)
         except ValueError:
-            kind = "an integer count" if name.endswith("_counts") else "a number"
-            raise CsvRowError("not_a_number", f", column '{name}': {text!r} is not {kind}") from None
-    return tuple(values)  # type: ignore[return-value]
+            pass
+        else:
+            if not is_count or _COUNT_MIN <= value <= _COUNT_MAX:
+                return value
+            raise CsvRowError("not_a_number", f", column '{name}': {text!r} is not {kind} (count out of int64 range)")
+    raise CsvRowError("not_a_number", f", column '{name}': {text!r} is not {kind}")
 
 
-def _parse_csv_line(path: Path, line_no: int, line: str) -> None:
-    """Slow path: find exactly what is wrong with one CSV line, raise naming it."""
+def _check_utf8(path: Path, line_no: int, line: str) -> None:
+    """A line read with ``errors="surrogateescape"`` must hold no byte that is not UTF-8."""
+    bad = _UNDECODABLE.search(line)
+    if bad is not None:
+        field = line.count(",", 0, bad.start())
+        column = f", column '{CSV_COLUMNS[field]}'" if field < len(CSV_COLUMNS) else ""
+        raise LogFormatError(f"{path}: line {line_no}{column}: byte 0x{ord(bad.group()) - 0xDC00:02x} "
+                             "is not UTF-8 text")
+
+
+def _parse_csv_line(path: Path, line_no: int, line: str) -> tuple[float, float, float, int, int]:
+    """Slow path: one CSV line parsed by the row parser, or the error naming what is wrong."""
+    _check_utf8(path, line_no, line)
     try:
-        parse_csv_row(line)
+        return parse_csv_row(line)
     except CsvRowError as exc:
         raise LogFormatError(f"{path}: line {line_no}{exc.detail}") from None
 
@@ -230,10 +276,9 @@ def _parse_csv_block(path: Path, lines: list[str], first_line_no: int) -> np.nda
             raise LogFormatError(f"{path}: line {first_line_no + k}: empty line inside the log")
     try:
         return np.loadtxt(lines, delimiter=",", dtype=ROW_DTYPE, comments=None, ndmin=1)
-    except ValueError:
-        for k, line in enumerate(lines):
-            _parse_csv_line(path, first_line_no + k, line)
-        raise
+    except ValueError:  # its message has a chunk-relative row: the row parser names the line, or decides
+        return np.array([_parse_csv_line(path, first_line_no + k, line) for k, line in enumerate(lines)],
+                        dtype=ROW_DTYPE)
 
 
 def check_csv_header(path: Path, header: str) -> None:
@@ -255,10 +300,12 @@ def check_csv_header(path: Path, header: str) -> None:
 
 
 def _iter_csv(path: Path, chunk_samples: int, checker: _Checker) -> Iterator[RobotLog]:
-    with path.open("r", encoding="utf-8", newline="") as fh:
+    # surrogateescape: a byte that is not UTF-8 reaches the line checks, which name its line and column
+    with path.open("r", encoding="utf-8", errors="surrogateescape", newline="") as fh:
         header = fh.readline()
         if not header:
             raise LogFormatError(f"{path}: line 1: empty file, expected the header '{CSV_HEADER}'")
+        _check_utf8(path, 1, header)
         check_csv_header(path, header)
         line_no = 2
         pending_blank: int | None = None
@@ -352,6 +399,10 @@ def _iter_rmlog(path: Path, chunk_samples: int, checker: _Checker) -> Iterator[R
                 f"truncated binary log, header says {rows} rows but the file holds {available}"
                 + (f" and {extra} stray bytes" if extra else "")
             )
+        if rows is not None and size > RMLOG_HEADER_SIZE + rows * ROW_DTYPE.itemsize:
+            end = RMLOG_HEADER_SIZE + rows * ROW_DTYPE.itemsize
+            raise LogFormatError(f"{path}: byte {end}: header says {rows} rows, file holds more "
+                                 f"({size - end} bytes after row {rows})")
         total = available if rows is None else rows
         done = 0
         while done < total:
@@ -370,14 +421,18 @@ def iter_log_chunks(
     *,
     sample_period_s: float | None = None,
     max_counts_per_sample: int | None = None,
+    max_current_a: float | None = None,
 ) -> Iterator[RobotLog]:
-    """Read a long log chunk by chunk (validation continues across chunk edges)."""
+    """Read a long log chunk by chunk (validation continues across chunk edges). Each limit given
+    is checked: the time step (``sample_period_s``), the encoder increment per sample
+    (``max_counts_per_sample``, ``pipeline.encoder_jump_limit``), the magnitude of a current
+    reference (``max_current_a``, ``pipeline.current_ref_limit_a``)."""
     path = Path(path)
     if chunk_samples < 1:
         raise ValueError(f"chunk_samples must be >= 1, got {chunk_samples}")
     if not path.is_file():
         raise LogFormatError(f"{path}: no such log file")
-    checker = _Checker(path, sample_period_s, max_counts_per_sample)
+    checker = _Checker(path, sample_period_s, max_counts_per_sample, max_current_a)
     if _is_binary(path):
         yield from _iter_rmlog(path, chunk_samples, checker)
     else:
@@ -389,11 +444,14 @@ def read_log(
     *,
     sample_period_s: float | None = None,
     max_counts_per_sample: int | None = None,
+    max_current_a: float | None = None,
 ) -> RobotLog:
-    """Read a whole CSV or ``.rmlog`` log (format chosen by content), validated."""
+    """Read a whole CSV or ``.rmlog`` log (format chosen by content), validated as
+    ``iter_log_chunks`` does."""
     chunks = list(
         iter_log_chunks(
-            path, 1 << 20, sample_period_s=sample_period_s, max_counts_per_sample=max_counts_per_sample
+            path, 1 << 20, sample_period_s=sample_period_s, max_counts_per_sample=max_counts_per_sample,
+            max_current_a=max_current_a,
         )
     )
     if not chunks:

@@ -39,6 +39,23 @@ N_POSE_STATE = 8
 
 
 @njit(cache=True, error_model="numpy")
+def increment_exceeds(later_counts, earlier_counts, limit_counts):
+    """Whether the encoder increment ``later - earlier`` is larger in magnitude than
+    ``limit_counts``, exact for any two int64 counts (scalars in the kernel, arrays elementwise in
+    the log readers, which share this check).
+
+    Why not ``abs(later - earlier) > limit``: int64 differences wrap around, so a count going from
+    0 to -2**63 gives a difference of -2**63, whose abs() wraps to -2**63 as well, and an impossible
+    jump would pass every limit. A difference has wrapped exactly when the operands' signs differ
+    and the result's sign differs from ``later``'s; that, or an in-range difference beyond the
+    limit on either side (no abs()), is an excess.
+    """
+    step = later_counts - earlier_counts
+    wrapped = ((later_counts ^ earlier_counts) & (later_counts ^ step)) < 0
+    return wrapped | (step > limit_counts) | (step < -limit_counts)
+
+
+@njit(cache=True, error_model="numpy")
 def body_velocity(wheel_speed_left_radps, wheel_speed_right_radps, wheel_radius_m, track_width_m):
     """Direct kinematics, eq. (10)-(11): wheel speeds -> (speed_mps, yaw_rate_radps)."""
     speed = 0.5 * wheel_radius_m * (wheel_speed_right_radps + wheel_speed_left_radps)

@@ -34,12 +34,18 @@ from services.estimator import observer as ob
 from services.estimator import windows as wd
 from services.estimator.features import SpectrumConfig, WindowFeatures, window_features
 from services.estimator.odometry import N_POSE_STATE, P_DISTANCE, P_X, P_Y, P_YAW, Odometry, body_velocity, \
-    dead_reckoning_step
+    dead_reckoning_step, increment_exceeds
 from services.estimator.profile import WHEELS, RobotProfile
 from services.estimator.windows import WindowConfig
 
 # Highest wheel surface speed treated as physical when checking encoder increments (m/s).
 DEFAULT_MAX_WHEEL_SPEED_MPS = 5.0
+CURRENT_REF_LIMIT_FACTOR = 10.0
+"""A current reference beyond this many times the motor's ``current_limit_a`` is a corrupt value,
+not a command: the driver delivers at most its limit, and a controller asks for more only while it
+saturates (an integrator winding up), by a small factor, not by ten. Generous on purpose, a real
+log is never refused for that; what it keeps out are values that are finite but not physical,
+such as 1e100 A, whose squares overflow the window features' fits after the state has moved on."""
 # A time step further than this fraction from the profile's period breaks the filters' discretisation.
 PERIOD_TOLERANCE_FRAC = 0.5
 # Samples of history allocated at a time (16 s at 2 kHz); grows when an open window needs more.
@@ -69,7 +75,8 @@ K_RADIUS = K_RAD_PER_COUNT + 2  # m
 K_TRACK = K_RADIUS + 1  # m
 K_PERIOD = K_TRACK + 1  # s
 K_MAX_COUNTS = K_PERIOD + 1  # largest plausible encoder increment per tick
-K_DETECTOR = K_MAX_COUNTS + 1  # windows.detector_params
+K_MAX_CURRENT = K_MAX_COUNTS + 1  # largest plausible |current reference|, A
+K_DETECTOR = K_MAX_CURRENT + 1  # windows.detector_params
 
 # Layout of the packed float state vector.
 F_OBS_LEFT = 0  # observer state of each wheel
@@ -93,6 +100,7 @@ _ERRORS = {
     3: ("time_s", "does not increase"),
     4: ("time_s", "steps by {dt:.6g} s, not the profile's sample period {ts:.6g} s"),
     5: ("encoder_counts", "jumps by {jump} counts in one sample, more than the possible {limit}"),
+    6: ("current_ref_a", "current reference {current!r} A is beyond the plausible magnitude of {max_current:g} A"),
 }
 
 
@@ -102,12 +110,18 @@ def encoder_jump_limit(profile: RobotProfile, max_wheel_speed_mps: float = DEFAU
     return math.ceil(wheel_rad_per_tick / min(profile.wheel_rad_per_count(w) for w in WHEELS))
 
 
+def current_ref_limit_a(profile: RobotProfile) -> float:
+    """Largest |current reference| taken as real: ``CURRENT_REF_LIMIT_FACTOR`` times the larger
+    motor current limit of the profile."""
+    return CURRENT_REF_LIMIT_FACTOR * max(getattr(profile.motor, w).current_limit_a for w in WHEELS)
+
+
 class EstimatorInputError(ValueError):
     """A chunk the estimator cannot use; the message names the sample and the field."""
 
 
 @njit(cache=True, error_model="numpy")
-def _check_chunk(time_s, current_ref_a, counts, istate, last_time, period_s, max_counts):
+def _check_chunk(time_s, current_ref_a, counts, istate, last_time, period_s, max_counts, max_current):
     """Validate before touching any state. Returns (code, row, wheel)."""
     prev_t = last_time
     started = istate[I_STARTED] == 1
@@ -120,15 +134,17 @@ def _check_chunk(time_s, current_ref_a, counts, istate, last_time, period_s, max
         for w in range(2):
             if not math.isfinite(current_ref_a[i, w]):
                 return 2, i, w
+            if abs(current_ref_a[i, w]) > max_current:
+                return 6, i, w
         if started:
             dt = t - prev_t
             if not dt > 0.0:
                 return 3, i, -1
             if abs(dt - period_s) > PERIOD_TOLERANCE_FRAC * period_s:
                 return 4, i, -1
-            if abs(counts[i, 0] - prev_l) > max_counts:
+            if increment_exceeds(counts[i, 0], prev_l, max_counts):
                 return 5, i, 0
-            if abs(counts[i, 1] - prev_r) > max_counts:
+            if increment_exceeds(counts[i, 1], prev_r, max_counts):
                 return 5, i, 1
         started = True
         prev_t = t
@@ -146,7 +162,7 @@ def _run_chunk(time_s, current_ref_a, counts, history, const, fstate, istate, em
     Returns ``(code, row, wheel, n_emitted)`` with ``_check_chunk``'s error triple; on an error
     no state has changed."""
     code, row, wheel = _check_chunk(time_s, current_ref_a, counts, istate, fstate[F_LAST_TIME],
-                                    const[K_PERIOD], const[K_MAX_COUNTS])
+                                    const[K_PERIOD], const[K_MAX_COUNTS], const[K_MAX_CURRENT])
     if code != 0:
         return code, row, wheel, 0
     n = time_s.shape[0]
@@ -277,7 +293,8 @@ class Estimator:
 
     ``on_window(features)`` is called for every completed window, also returned in the chunk.
     ``max_counts_per_sample`` bounds the encoder increment per tick (default: a wheel surface
-    speed of ``DEFAULT_MAX_WHEEL_SPEED_MPS``). ``start_pose`` (x_m, y_m, yaw_rad, odom frame) and
+    speed of ``DEFAULT_MAX_WHEEL_SPEED_MPS``), ``max_current_a`` the magnitude of a current reference
+    (default: ``current_ref_limit_a``). ``start_pose`` (x_m, y_m, yaw_rad, odom frame) and
     ``start_distance_m`` let a new estimator continue the path of an earlier one (a live stream
     that lost samples restarts the observers but not the pose); ``start_increment_counts`` is the
     encoder increment per sample (left, right; may be fractional, a mean) just before the first
@@ -296,6 +313,7 @@ class Estimator:
         start_distance_m: float = 0.0,
         start_increment_counts: tuple[float, float] = (0.0, 0.0),
         max_counts_per_sample: int | None = None,
+        max_current_a: float | None = None,
     ) -> None:
         self.profile = profile
         self.on_window = on_window
@@ -309,13 +327,14 @@ class Estimator:
         if max_counts_per_sample is None:
             max_counts_per_sample = encoder_jump_limit(profile)
         self.max_counts_per_sample = int(max_counts_per_sample)
+        self.max_current_a = current_ref_limit_a(profile) if max_current_a is None else float(max_current_a)
         params = wd.detector_params(window_config, sample_period_s=self._period, wheel_radius_m=self._radius)
         self._min_window_n = int(params[wd.DP_MIN_N])
         self._const = np.concatenate([
             ob.observer_constants(profile).ravel(),
             ob.inertia_matrix_kgm2(profile).ravel(),
             [profile.wheel_rad_per_count(w) for w in WHEELS],
-            [self._radius, body.track_width_m, self._period, self.max_counts_per_sample],
+            [self._radius, body.track_width_m, self._period, self.max_counts_per_sample, self.max_current_a],
             params,
         ])
         self._fstate = np.concatenate([np.zeros(F_DETECTOR), wd.detector_state(params)])
@@ -336,8 +355,9 @@ class Estimator:
     def feed(self, time_s, current_ref_a, encoder_counts) -> EstimatorChunk:
         """Run one chunk: ``time_s`` (n,), ``current_ref_a`` (n, 2) A, ``encoder_counts`` (n, 2) int.
 
-        Raises ``EstimatorInputError`` (the state is then unchanged) for non-finite values, time
-        that does not advance by the sample period, or an impossible encoder jump.
+        Raises ``EstimatorInputError`` (the state is then unchanged) for non-finite values, a
+        current reference beyond ``max_current_a``, time that does not advance by the sample
+        period, or an impossible encoder jump.
         """
         time_s = np.ascontiguousarray(time_s, dtype=np.float64)
         current_ref_a = np.ascontiguousarray(current_ref_a, dtype=np.float64)
@@ -355,7 +375,7 @@ class Estimator:
         code, bad_row, wheel, n_windows = _run_chunk(time_s, current_ref_a, encoder_counts, self._history,
                                                      self._const, self._fstate, self._istate, self._emitted)
         if code:
-            self._raise(code, bad_row, wheel, time_s, encoder_counts)
+            self._raise(code, bad_row, wheel, time_s, current_ref_a, encoder_counts)
         self._index += n
         windows = self._windows(n_windows) if n_windows else []
         return EstimatorChunk(time_s, self._history[:, row:row + n], windows)
@@ -388,15 +408,15 @@ class Estimator:
         # every window lies in the slab, is disjoint from the others and has >= min_window_n samples
         self._emitted = np.empty((samples // self._min_window_n + 2, 2), dtype=np.int64)
 
-    def _raise(self, code, row, wheel, time_s, counts) -> None:
+    def _raise(self, code, row, wheel, time_s, current_ref_a, counts) -> None:
         column, what = _ERRORS[code]
         if wheel >= 0:
             column = f"{column}[{WHEELS[wheel]}]"
         prev_counts = self._istate[wheel] if row == 0 else counts[row - 1, wheel]
         prev_time = self._fstate[F_LAST_TIME] if row == 0 else time_s[row - 1]
         detail = what.format(dt=time_s[row] - prev_time, ts=self._period,
-                             jump=int(counts[row, wheel] - prev_counts) if wheel >= 0 else 0,
-                             limit=self.max_counts_per_sample)
+                             jump=int(counts[row, wheel]) - int(prev_counts), limit=self.max_counts_per_sample,
+                             current=float(current_ref_a[row, wheel]), max_current=self.max_current_a)
         raise EstimatorInputError(f"sample {self._index + row} (row {row} of this chunk), {column}: {detail}")
 
     def _windows(self, n_windows: int) -> list[WindowFeatures]:

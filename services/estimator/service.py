@@ -45,7 +45,7 @@ from services.estimator.features import WheelWindowStats, WindowFeatures
 from services.estimator.live import Discontinuity
 from services.estimator.logio import Chunk, iter_log_chunks
 from services.estimator.odometry import P_DISTANCE, P_X, P_Y, P_YAW, dead_reckoning_step
-from services.estimator.pipeline import Estimator
+from services.estimator.pipeline import Estimator, current_ref_limit_a, encoder_jump_limit
 from services.estimator.profile import WHEELS, RobotProfile
 from services.estimator.windows import WindowConfig
 from services.estimator.outbox import Outbox, OutboxPublisher
@@ -217,7 +217,10 @@ class RobotRun:
         transient in the torques) and the pose and the distance driven move on by that travel
         (eq. (16)-(18) over one step, the first new sample's own increment included); else they
         start at rest and the pose stays where it was. Either way the settling is no steady window
-        (the detector needs constant speed), and a status message says what happened."""
+        (the detector needs constant speed), and a status message says what happened. When the
+        robot's clock went back (a restart, or a garbled time such as 1e306 s before it), the pose
+        and status schedules restart at the next sample: left on the old clock they would stay
+        silent until the new one caught up."""
         out = self.finish()
         pose = self.estimator.odometry.state.copy()
         increment = (0.0, 0.0)
@@ -235,6 +238,8 @@ class RobotRun:
                                    start_distance_m=float(pose[P_DISTANCE]), start_increment_counts=increment)
         self.distance_m = float(pose[P_DISTANCE])
         out.append(self.status(self._state or "driving", f"input discontinuity: {gap.describe()}"))
+        if not gap.after_s > gap.before_s:
+            self._next_pose_s = self._next_status_s = None
         return out
 
     def _pose(self, chunk) -> Outgoing:
@@ -296,8 +301,11 @@ def sim_chunks(twin, chunk_samples: int) -> Iterator[Chunk]:
 
 
 def replay_chunks(path, chunk_samples: int, profile: RobotProfile) -> Iterator[Chunk]:
-    """A recorded robot log (CSV or .rmlog) read chunk by chunk."""
-    for part in iter_log_chunks(path, chunk_samples, sample_period_s=profile.timing.sample_period_s):
+    """A recorded robot log (CSV or .rmlog) read chunk by chunk, checked against the estimator's
+    input limits, so that a bad row is an error naming its file and line."""
+    for part in iter_log_chunks(path, chunk_samples, sample_period_s=profile.timing.sample_period_s,
+                                max_counts_per_sample=encoder_jump_limit(profile),
+                                max_current_a=current_ref_limit_a(profile)):
         yield part.time_s, part.current_ref_a, part.encoder_counts
 
 

@@ -63,6 +63,9 @@ BAD_LOGS = {
     "NaN": (60, lambda f: ",".join(f[:2] + ["nan"] + f[3:]), r"line 60.*column 'current_ref_right_a'.*not finite"),
     "encoder jump": (80, lambda f: ",".join(f[:3] + [str(int(f[3]) + 5000)] + f[4:]),
                      r"line 80.*column 'encoder_left_counts'"),
+    "absurd current": (90, lambda f: ",".join(f[:1] + ["1e100"] + f[2:]),
+                       r"line 90, column 'current_ref_left_a': current reference 1e\+100 A is beyond the plausible "
+                       r"magnitude of 40 A"),
 }
 
 

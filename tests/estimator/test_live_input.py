@@ -7,7 +7,11 @@ jump are breaks the run carries on across, with the pose moved on by the encoder
 
 from __future__ import annotations
 
+import errno
+import logging
 import os
+import socket
+import struct
 import threading
 import time
 
@@ -16,8 +20,8 @@ import pytest
 
 from schemas.robot import Pose, RobotStatus, TerrainObservation, TorqueBatch
 from services.estimator.live import Discontinuity, LiveInput, LiveLogDecoder, live_chunks
-from services.estimator.logio import LogFormatError, rows_to_log, write_log
-from services.estimator.pipeline import encoder_jump_limit
+from services.estimator.logio import CSV_HEADER, ROW_DTYPE, LogFormatError, rmlog_header, rows_to_log, write_log
+from services.estimator.pipeline import current_ref_limit_a, encoder_jump_limit
 from services.estimator.service import RobotConfig, RobotRun
 from services.estimator.twin import simulate, straight_mission
 
@@ -37,7 +41,7 @@ def gravel(profile, tmp_path_factory):
 def _decoder(profile, rejects=None):
     on_reject = None if rejects is None else (lambda reason, message: rejects.append((reason, message)))
     return LiveLogDecoder("robot-link", profile.timing.sample_period_s, encoder_jump_limit(profile),
-                          on_reject=on_reject)
+                          current_ref_limit_a(profile), on_reject=on_reject)
 
 
 def _decode_in_pieces(decoder, data: bytes, n_pieces: int, seed: int):
@@ -100,9 +104,151 @@ def test_noise_without_newlines_is_dropped_and_the_rows_after_it_decode(profile,
     pieces += decoder.push(bytes(range(1, 10)) * 1000)  # 9 kB of line noise with no newline in it
     pieces += decoder.push(b"\n" + b"".join(lines[6:]))
     pieces += decoder.finish()
-    assert [r for r, _ in rejects] == ["line_too_long", "empty_line"]  # the newline after it ends an empty line
+    assert [r for r, _ in rejects] == ["line_too_long"]  # the newline after it ends that line, not another
     assert "line 7: more than 4096 bytes without a newline" in rejects[0][1]
     assert np.array_equal(_rows(pieces)["time_s"], robot_log.time_s)
+
+
+def test_an_over_long_line_is_one_rejection_however_it_arrives(profile, gravel):
+    """Continuous noise in 4 kB pieces, then the rest of its line: one rejection for the line,
+    and the lines after it keep their numbers."""
+    robot_log, csv, _ = gravel
+    lines = csv.read_bytes().splitlines(keepends=True)
+    rejects: list[tuple[str, str]] = []
+    decoder = _decoder(profile, rejects)
+    pieces = decoder.push(b"".join(lines[:6]))
+    for _ in range(5):  # 20 kB of noise, line 7
+        pieces += decoder.push(b"\x55" * 4096)
+    pieces += decoder.push(b"noise ends\n" + b"0.1,oops\n" + b"".join(lines[6:]))  # line 8 is bad
+    pieces += decoder.finish()
+    assert [r for r, _ in rejects] == ["line_too_long", "field_count"]
+    assert decoder.rejected == {"line_too_long": 1, "field_count": 1}
+    assert "robot-link: line 7: more than 4096 bytes" in rejects[0][1] and "robot-link: line 8: " in rejects[1][1]
+    assert np.array_equal(_rows(pieces)["time_s"], robot_log.time_s)
+
+
+def test_a_stream_ending_inside_an_over_long_line_adds_no_rejection(profile):
+    rejects: list[tuple[str, str]] = []
+    decoder = _decoder(profile, rejects)
+    decoder.push((CSV_HEADER + "\n0.0,0.1,0.1,0,0\n").encode())
+    decoder.push(b"x" * 5000)
+    assert decoder.push(b"y" * 100) == [] and decoder.finish() == []
+    assert decoder.rejected == {"line_too_long": 1}
+
+
+def _csv_stream(rows) -> bytes:
+    return (CSV_HEADER + "\n" + "".join(f"{t!r},{a!r},{b!r},{c},{d}\n" for t, a, b, c, d in rows)).encode()
+
+
+def test_a_time_far_beyond_the_clock_is_a_time_step_break_at_its_line_and_no_row_is_lost(profile):
+    """1e306 s is finite but no count of periods fits it: a time_step break (then the clock goes
+    back to the next good row), named by line, with every row of the same read kept."""
+    period = profile.timing.sample_period_s
+    rows = [(k * period, 0.1, 0.1, k, k) for k in range(4)]
+    rows[2] = (1e306, 0.1, 0.1, 2, 2)  # line 4
+    pieces = _decoder(profile).push(_csv_stream(rows))
+    far, back = _breaks(pieces)
+    assert (far.reason, far.at, far.before_s, far.after_s) == ("time_step", "line 4", period, 1e306)
+    assert far.describe() == f"time_step at line 4, between t={period!r} s and t=1e+306 s"
+    assert (back.reason, back.at, back.travel_counts) == ("time_not_increasing", "line 5", None)
+    assert [len(p) for p in pieces if not isinstance(p, Discontinuity)] == [2, 1, 1]
+    assert _rows(pieces)["time_s"].tolist() == [0.0, period, 1e306, 3 * period]
+
+
+def test_a_binary_row_with_a_time_far_beyond_the_clock_is_a_break_at_its_row(profile):
+    period = profile.timing.sample_period_s
+    rows = np.zeros(4, ROW_DTYPE)
+    rows["time_s"] = np.arange(4) * period
+    rows["time_s"][2] = 1e306
+    pieces = _decoder(profile).push(rmlog_header(period, None) + rows.tobytes())
+    assert [(b.reason, b.at) for b in _breaks(pieces)] == [("time_step", "row 3"), ("time_not_increasing", "row 4")]
+    assert np.array_equal(_rows(pieces)["time_s"], rows["time_s"])
+
+
+def test_counts_outside_int64_and_digits_only_python_reads_are_not_numbers(profile):
+    """As a replay refuses them: a count beyond int64, digit-group underscores, Arabic-Indic digits."""
+    period = profile.timing.sample_period_s
+    text = _csv_stream([(0.0, 0.1, 0.1, 0, 0)]) + (
+        f"{period!r},0.1,0.1,99999999999999999999,1\n"
+        f"{period!r},0.1,0.1,1_0,1\n"
+        f"{period!r},0.1,0.1,1,\u0661\n"
+        f"{period!r},0.1,1_0.5,1,1\n"
+        f"{period!r},0.1,0.1,1,1\n"
+    ).encode()
+    rejects: list[tuple[str, str]] = []
+    decoder = _decoder(profile, rejects)
+    pieces = decoder.push(text)
+    assert decoder.rejected == {"not_a_number": 4}
+    assert [m for _, m in rejects] == [
+        "robot-link: line 3, column 'encoder_left_counts': '99999999999999999999' is not an integer count "
+        "(count out of int64 range)",
+        "robot-link: line 4, column 'encoder_left_counts': '1_0' is not an integer count",
+        "robot-link: line 5, column 'encoder_right_counts': '\u0661' is not an integer count",
+        "robot-link: line 6, column 'current_ref_right_a': '1_0.5' is not a number",
+    ]
+    assert _rows(pieces)["encoder_left_counts"].tolist() == [0, 1]
+
+
+def test_a_negative_time_is_dropped_and_named(profile):
+    """Every message a robot publishes has time_s >= 0, so a row before time 0 would end the run when
+    its torque batch or pose is built: it is dropped at input, CSV line or binary row named."""
+    period = profile.timing.sample_period_s
+    rows = [(-period, 0.1, 0.1, 0, 0)] + [(k * period, 0.1, 0.1, k, k) for k in range(4)]
+    rejects: list[tuple[str, str]] = []
+    pieces = _decoder(profile, rejects).push(_csv_stream(rows))
+    assert rejects == [("negative_time", f"robot-link: line 2, column 'time_s': time {-period!r} s is negative: "
+                                         "robot time starts at 0 s")]
+    assert not _breaks(pieces) and np.concatenate(pieces)["time_s"].tolist() == [k * period for k in range(4)]
+    rejects.clear()
+    _decoder(profile, rejects).push(rmlog_header(period, None) + np.array(rows, dtype=ROW_DTYPE).tobytes())
+    assert [m for _, m in rejects] == [f"robot-link: row 1, column 'time_s': time {-period!r} s is negative: "
+                                       "robot time starts at 0 s"]
+
+
+def test_a_current_reference_beyond_the_plausible_is_dropped_and_named(profile):
+    """1e100 A is finite; the estimator's features would overflow on it. Refused at input, CSV
+    line or binary row and column named, like any row that does not parse."""
+    period = profile.timing.sample_period_s
+    limit_a = current_ref_limit_a(profile)
+    assert limit_a == 40.0  # ten times the paper robot's 4 A motor current limit
+    rows = [(k * period, 0.1, 0.1, k, k) for k in range(5)]
+    rows[2] = (2 * period, 1e100, 0.1, 2, 2)
+    rows[3] = (3 * period, 0.1, -40.5, 3, 3)
+    rejects: list[tuple[str, str]] = []
+    decoder = _decoder(profile, rejects)
+    pieces = decoder.push(_csv_stream(rows))
+    assert decoder.rejected == {"current_out_of_range": 2}
+    assert [m for _, m in rejects] == [
+        "robot-link: line 4, column 'current_ref_left_a': current reference 1e+100 A is beyond the plausible "
+        "magnitude of 40 A",
+        "robot-link: line 5, column 'current_ref_right_a': current reference -40.5 A is beyond the plausible "
+        "magnitude of 40 A",
+    ]
+    (gap,) = _breaks(pieces)
+    assert (gap.reason, gap.at, gap.lost_samples, gap.travel_counts) == ("samples_lost", "line 6", 2, (3, 3))
+
+    binary = np.array(rows, dtype=ROW_DTYPE)
+    rejects.clear()
+    decoder = _decoder(profile, rejects)
+    pieces = decoder.push(rmlog_header(period, None) + binary.tobytes())
+    assert [m for _, m in rejects] == [
+        "robot-link: row 3, column 'current_ref_left_a': current reference 1e+100 A is beyond the plausible "
+        "magnitude of 40 A",
+        "robot-link: row 4, column 'current_ref_right_a': current reference -40.5 A is beyond the plausible "
+        "magnitude of 40 A",
+    ]
+    assert _rows(pieces)["time_s"].tolist() == [0.0, period, 4 * period]
+
+
+def test_an_encoder_count_wrapping_int64_is_an_encoder_jump_without_travel(profile):
+    """0 -> -2**63 in one period: the int64 difference wraps to -2**63 and its abs() too, so only
+    a wrap-proof comparison sees the jump."""
+    period = profile.timing.sample_period_s
+    rows = [(0.0, 0.1, 0.1, 0, 0), (period, 0.1, 0.1, -2**63, 1), (2 * period, 0.1, 0.1, -2**63 + 1, 2)]
+    pieces = _decoder(profile).push(_csv_stream(rows))
+    (jump,) = _breaks(pieces)
+    assert (jump.reason, jump.at, jump.travel_counts) == ("encoder_jump", "line 3", None)
+    assert [len(p) for p in pieces if not isinstance(p, Discontinuity)] == [1, 2]
 
 
 def test_a_binary_stream_cut_inside_a_row_keeps_the_whole_rows(profile, gravel):
@@ -232,3 +378,67 @@ def test_an_input_that_cannot_be_opened_is_an_error_naming_it(tmp_path, free_por
         LiveInput(str(tmp_path / "missing"))
     with pytest.raises(ValueError, match="expected tcp:HOST:PORT"):
         LiveInput("tcp:7447")
+
+
+def test_a_link_reset_ends_the_stream_as_a_close_does(profile, gravel, caplog):
+    """A bridge that resets the TCP connection (RST, not FIN) after its rows: every row arrives,
+    the reader ends as at a clean close, and the log says the link was reset."""
+    robot_log, csv, _ = gravel
+    n_rows = 2000
+    part = b"".join(csv.read_bytes().splitlines(keepends=True)[:1 + n_rows])  # the header, then the rows
+    with socket.create_server(("127.0.0.1", 0)) as server:
+        server.settimeout(10)
+
+        def bridge():
+            connection, _ = server.accept()
+            connection.sendall(part)
+            time.sleep(0.3)  # the rows are read before the reset discards what is unread
+            connection.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+            connection.close()
+
+        writer = threading.Thread(target=bridge)
+        writer.start()
+        with caplog.at_level(logging.WARNING, logger="services.estimator.live"):
+            chunks = list(live_chunks(LiveInput(f"tcp:127.0.0.1:{server.getsockname()[1]}"), _decoder(profile), 100,
+                                      threading.Event()))
+        writer.join(timeout=10)
+    assert np.array_equal(np.concatenate([c[0] for c in chunks]), robot_log.time_s[:n_rows])
+    assert any("the link was reset (Connection reset by peer)" in r.getMessage() for r in caplog.records)
+
+
+def test_an_io_error_of_the_device_ends_the_stream_and_the_rows_before_it_are_kept(profile, gravel, tmp_path,
+                                                                                    monkeypatch):
+    """A USB serial device unplugged reads EIO: the end of the stream, after the rows it sent."""
+    robot_log, csv, _ = gravel
+    path = tmp_path / "ttyACM0"
+    n_rows = 1000
+    path.write_bytes(b"".join(csv.read_bytes().splitlines(keepends=True)[:1 + n_rows]))  # under one read
+    live_input = LiveInput(str(path))
+    real_read = os.read
+    reads = []
+
+    def read(fd, n):  # the device's first read gets the rows, the next one fails as an unplugged one does
+        if fd == live_input.fd:
+            reads.append(n)
+            if len(reads) > 1:
+                raise OSError(errno.EIO, os.strerror(errno.EIO))
+        return real_read(fd, n)
+
+    monkeypatch.setattr(os, "read", read)
+    chunks = list(live_chunks(live_input, _decoder(profile), 100, threading.Event()))
+    assert len(reads) == 2
+    assert np.array_equal(np.concatenate([c[0] for c in chunks]), robot_log.time_s[:n_rows])
+
+
+def test_after_the_clock_went_back_poses_and_statuses_follow_the_new_clock(profile):
+    """A garbled 1e306 s row, then the right time again: without restarting the schedules, the
+    run would send no pose until its clock passed 1e306 s."""
+    period = profile.timing.sample_period_s
+    rows = [(k * period, 0.1, 0.1, 0, 0) for k in range(4000)]  # 2 s at rest
+    rows[2000] = (1e306, 0.1, 0.1, 0, 0)
+    _, messages = _run_over(profile, _decoder(profile).push(_csv_stream(rows)))
+    pose_times = [Pose.model_validate_json(m).time_s for m in messages["pose"]]
+    after = [t for t in pose_times if 1.0 < t < 1e300]
+    assert len(after) == 19 and after[-1] == pytest.approx(1.95, abs=period)  # 20 Hz on the new clock
+    statuses = [RobotStatus.model_validate_json(m) for m in messages["status"]]
+    assert [s.time_s for s in statuses if 1.0 < s.time_s < 1e300]  # a status on the new clock too

@@ -128,6 +128,31 @@ def test_bad_chunk_is_refused_and_leaves_state_unchanged(profile, log):
     np.testing.assert_allclose(rest.rolling_torque_nm, ref.rolling_torque_nm[100:], atol=1e-12)
 
 
+def test_an_implausible_current_or_a_wrapping_count_is_refused_before_any_state_changes(profile, log):
+    """Finite but not physical: 1e100 A (its squares overflow the window features) and a count
+    going to -2**63 (the int64 difference wraps). Both refused with the state unchanged, and the
+    stream then runs on exactly as if they never came."""
+    t, current, counts = log
+    est = Estimator(profile)
+    assert est.max_current_a == 40.0  # ten times the 4 A motor current limit
+    est.feed(t[:100], current[:100], counts[:100])
+    huge = current[100:200].copy()
+    huge[7, 0] = 1e100
+    with pytest.raises(EstimatorInputError, match=r"sample 107 .*current_ref_a\[left\]: current reference 1e\+100 A "
+                       r"is beyond the plausible magnitude of 40 A"):
+        est.feed(t[100:200], huge, counts[100:200])
+    wrapped = counts[100:200].copy()
+    wrapped[4, 1] = np.iinfo(np.int64).min
+    with pytest.raises(EstimatorInputError, match=r"sample 104 .*encoder_counts\[right\]: jumps by "
+                       rf"{-2**63 - int(counts[103, 1])} counts"):
+        est.feed(t[100:200], current[100:200], wrapped)
+    assert est.samples_seen == 100
+    rest = est.feed(t[100:], current[100:], counts[100:])
+    ref = estimate_log_signals(profile, log)
+    np.testing.assert_allclose(rest.rolling_torque_nm, ref.rolling_torque_nm[100:], atol=1e-12)
+    np.testing.assert_allclose(rest.distance_m, ref.distance_m[100:], atol=1e-12)
+
+
 def estimate_log_signals(profile, log):
     from services.estimator.logio import RobotLog
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from services.estimator.logio import (
-    CSV_HEADER, RMLOG_HEADER_SIZE, RMLOG_MAGIC, ROW_DTYPE, LogFormatError, RobotLog, iter_log_chunks,
+    CSV_COLUMNS, CSV_HEADER, RMLOG_HEADER_SIZE, RMLOG_MAGIC, ROW_DTYPE, LogFormatError, RobotLog, iter_log_chunks,
     read_log, rmlog_header, write_log,
 )
 
@@ -121,7 +121,15 @@ def test_wrong_header(tmp_path):
         (1, "0.0005,nan,0.1,1,1", ("line 3, column 'current_ref_left_a'", "not finite")),
         (1, "0.0005,inf,0.1,1,1", ("line 3, column 'current_ref_left_a'", "not finite")),
         (0, "-inf,0.1,0.1,0,0", ("line 2, column 'time_s'", "not finite")),
-        (2, "0.0005,0.1,0.1,2,2", ("line 4, column 'time_s'", "strictly increase")),
+        (0, "-0.0005,0.1,0.1,0,0", ("line 2, column 'time_s': time -0.0005 s is negative: robot time starts at 0 s",)),
+        (2, "0.0005,0.1,0.1,2,2", ("line 4, column 'time_s'", "time 0.0005 s is not after the previous "
+                                                             "sample's 0.0005 s (time must strictly increase)")),
+        (2, "0.001,0.1,0.1,99999999999999999999,2", ("line 4, column 'encoder_left_counts'",
+                                                     "'99999999999999999999' is not an integer count "
+                                                     "(count out of int64 range)")),
+        (2, "0.001,0.1,0.1,1_0,2", ("line 4, column 'encoder_left_counts': '1_0' is not an integer count",)),
+        (2, "0.001,0.1,0.1,2,\u0662", ("line 4, column 'encoder_right_counts': '\u0662' is not an integer count",)),
+        (2, "0.001,1_0.5,0.1,2,2", ("line 4, column 'current_ref_left_a': '1_0.5' is not a number",)),
     ],
 )
 def test_bad_csv_cell_names_line_and_column(tmp_path, row, text, needles):
@@ -130,6 +138,62 @@ def test_bad_csv_cell_names_line_and_column(tmp_path, row, text, needles):
     msg = _error(_csv(tmp_path, lines))
     for needle in needles:
         assert needle in msg
+
+
+def test_a_bad_count_in_a_later_chunk_names_its_line_in_the_file(tmp_path):
+    """Not the chunk-relative, 0-based row of numpy's own message."""
+    lines = [f"{k * TS!r},0.1,0.1,{k},{k}" for k in range(10)]
+    lines[7] = f"{7 * TS!r},0.1,0.1,99999999999999999999,7"
+    path = _csv(tmp_path, lines)
+    with pytest.raises(LogFormatError) as exc:
+        list(iter_log_chunks(path, 3))
+    assert str(exc.value) == (f"{path}: line 9, column 'encoder_left_counts': '99999999999999999999' is not an "
+                              "integer count (count out of int64 range)")
+
+
+@pytest.mark.parametrize(("line_no", "column"), [(1, "time_s"), (3, "current_ref_right_a"), (5, "encoder_right_counts")])
+def test_a_byte_that_is_not_utf8_names_its_line_and_column(tmp_path, line_no, column):
+    raw = [line.encode() for line in (CSV_HEADER, *GOOD)]
+    fields = raw[line_no - 1].split(b",")
+    k = CSV_COLUMNS.index(column)
+    fields[k] += b"\xff"
+    raw[line_no - 1] = b",".join(fields)
+    path = tmp_path / "bad.csv"
+    path.write_bytes(b"\n".join(raw) + b"\n")
+    assert _error(path) == f"{path}: line {line_no}, column '{column}': byte 0xff is not UTF-8 text"
+
+
+def _error_of_row(tmp_path, index: int, text: str, **limits) -> str:
+    """The read error of the good log with its row ``index`` replaced by ``text``."""
+    lines = list(GOOD)
+    lines[index] = text
+    return _error(_csv(tmp_path, lines), **limits)
+
+
+def test_a_current_reference_beyond_the_limit_is_refused(tmp_path):
+    msg = _error_of_row(tmp_path, 2, "0.001,0.1,1e100,2,2", max_current_a=40.0)
+    assert msg.endswith("line 4, column 'current_ref_right_a': current reference 1e+100 A is beyond the plausible "
+                        "magnitude of 40 A")
+    at_limit = [*GOOD[:2], "0.001,-40.0,40.0,2,2", *GOOD[3:]]  # the limit itself is plausible
+    assert len(read_log(_csv(tmp_path, at_limit), max_current_a=40.0)) == 4
+    log = _log(20)
+    bad = RobotLog(log.time_s, log.current_ref_a.copy(), log.encoder_counts)
+    bad.current_ref_a[12, 0] = -1e100
+    msg = _error(write_log(tmp_path / "log.rmlog", bad, sample_period_s=TS), max_current_a=40.0)
+    assert f"row 13 (byte {RMLOG_HEADER_SIZE + 12 * 40}), column 'current_ref_left_a': current reference -1e+100 A" in msg
+
+
+def test_an_encoder_count_wrapping_int64_is_an_impossible_jump(tmp_path):
+    """0 -> -2**63: the int64 difference wraps to -2**63, which no abs() makes larger than a limit."""
+    msg = _error_of_row(tmp_path, 1, "0.0005,0.1,0.1,-9223372036854775808,1", max_counts_per_sample=10)
+    assert msg.endswith("line 3, column 'encoder_left_counts': encoder jumped by 9223372036854775808 counts in one "
+                        "sample, more than the possible 10")
+    log = _log(10)
+    counts = log.encoder_counts.copy()
+    counts[6:, 1] = np.iinfo(np.int64).max  # from a small count to the largest: a wrap in the other direction
+    path = write_log(tmp_path / "log.rmlog", RobotLog(log.time_s, log.current_ref_a, counts), sample_period_s=TS)
+    assert f"row 7 (byte {RMLOG_HEADER_SIZE + 6 * 40}), column 'encoder_right_counts'" in _error(
+        path, max_counts_per_sample=10)
 
 
 def test_time_not_increasing_across_a_chunk_edge(tmp_path):
@@ -177,6 +241,17 @@ def test_truncated_binary(tmp_path):
     path.write_bytes(raw[:-13])
     msg = _error(path)
     assert "row 100" in msg and "truncated" in msg and "99" in msg
+
+
+@pytest.mark.parametrize(("header_rows", "stray", "bytes_after"), [(2, b"", 3 * 40), (5, b"xyz", 3)])
+def test_binary_holding_more_than_its_header_says(tmp_path, header_rows, stray, bytes_after):
+    """5 rows under a header saying 2, or 5 rows and 3 stray bytes under one saying 5."""
+    raw = bytearray(write_log(tmp_path / "log.rmlog", _log(5), sample_period_s=TS).read_bytes())
+    struct.pack_into("<Q", raw, 24, header_rows)  # the row count field
+    path = tmp_path / "more.rmlog"
+    path.write_bytes(bytes(raw) + stray)
+    assert _error(path) == (f"{path}: byte {RMLOG_HEADER_SIZE + header_rows * 40}: header says {header_rows} rows, "
+                            f"file holds more ({bytes_after} bytes after row {header_rows})")
 
 
 def test_truncated_binary_header(tmp_path):

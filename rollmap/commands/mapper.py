@@ -8,6 +8,7 @@ publishes ``rollmap/map/updates``. Safe to SIGKILL: a restart resumes from the d
 from __future__ import annotations
 
 import argparse
+import sys
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -36,11 +37,15 @@ def run(args: argparse.Namespace) -> int:
     from services.zenoh_config import config_from_args
 
     configure_from_args("mapper", args)
-    settings = MapperSettings(
-        db_path=args.db,
-        resolution_m=args.resolution,
-        drift_reference_m=args.drift_reference_m,
-        drift_max_m=args.drift_max_m,
-        max_batch=args.max_batch,
-    )
+    try:
+        settings = MapperSettings(
+            db_path=args.db,
+            resolution_m=args.resolution,
+            drift_reference_m=args.drift_reference_m,
+            drift_max_m=args.drift_max_m,
+            max_batch=args.max_batch,
+        )
+    except ValueError as exc:
+        print(f"rollmap mapper: {exc}", file=sys.stderr)
+        return 2
     return run_mapper(settings, config_from_args(args, "client"))

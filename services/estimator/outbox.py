@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import logging
 import queue
-import sqlite3
 import threading
 import time
 from dataclasses import dataclass
@@ -36,6 +35,7 @@ from schemas.base import WireError, decode_json
 from schemas.map import ObservationAck
 from services.mapper.client import observation_publisher
 from services.metrics import REGISTRY
+from services.sqlite_file import OUTBOX_APPLICATION_ID, open_owned, schema_layout
 
 log = logging.getLogger("rollmap.outbox")
 
@@ -63,8 +63,17 @@ class OutboxEntry:
     payload: bytes
 
 
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS outbox (id INTEGER PRIMARY KEY AUTOINCREMENT, run_id TEXT NOT NULL, seq INTEGER NOT NULL,
+                                   payload BLOB NOT NULL, UNIQUE (run_id, seq));
+CREATE TABLE IF NOT EXISTS acked (run_id TEXT PRIMARY KEY, seq INTEGER NOT NULL);
+"""
+
+
 class Outbox:
-    """Observations not yet acknowledged, in one SQLite file (synchronous=FULL: a power cut keeps them)."""
+    """Observations not yet acknowledged, in one SQLite file (synchronous=FULL: a power cut keeps them).
+    A file that is not an outbox (another program's database, a map) raises ``ForeignDatabaseError``
+    and is left unchanged (`services.sqlite_file`)."""
 
     def __init__(self, path: str | Path, max_entries: int = MAX_ENTRIES) -> None:
         self.path = Path(path)
@@ -72,12 +81,10 @@ class Outbox:
         self.max_entries = max_entries
         self.dropped = 0
         self._lock = threading.Lock()
-        self._db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
+        self._db = open_owned(self.path, OUTBOX_APPLICATION_ID, schema_layout(SCHEMA))
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
-        self._db.execute("CREATE TABLE IF NOT EXISTS outbox (id INTEGER PRIMARY KEY AUTOINCREMENT, "
-                         "run_id TEXT NOT NULL, seq INTEGER NOT NULL, payload BLOB NOT NULL, UNIQUE (run_id, seq))")
-        self._db.execute("CREATE TABLE IF NOT EXISTS acked (run_id TEXT PRIMARY KEY, seq INTEGER NOT NULL)")
+        self._db.executescript(SCHEMA)
 
     def close(self) -> None:
         with self._lock:

@@ -52,7 +52,7 @@ def drift_weight(distance_since_fix_m: float, reference_m: float, max_m: float) 
 
 def resolution_quanta(resolution_m: float) -> int:
     """The cell size in quanta; the resolution must be a whole number of micrometres."""
-    q = round(resolution_m / POSITION_QUANTUM_M)
+    q = round(resolution_m / POSITION_QUANTUM_M) if math.isfinite(resolution_m) else 0
     if q <= 0 or abs(q * POSITION_QUANTUM_M - resolution_m) > 1e-12:
         raise ValueError(f"resolution {resolution_m!r} m must be a positive whole number of micrometres")
     return q

@@ -71,7 +71,7 @@ from schemas.map import (
 from schemas.robot import TerrainObservation, check_key_robot
 from services.mapper.mapstate import BatchResult, MapState, QueryError
 from services.mapper.plausibility import check_plausible
-from services.mapper.store import MapStore
+from services.mapper.store import MapStore, StoreError
 from services.metrics import REGISTRY, Registry
 
 log = logging.getLogger("rollmap.mapper")
@@ -112,6 +112,11 @@ class MapperSettings:
     drift_max_m: float = 1000.0
     max_batch: int = 2000
     tile_size_cells: int = 64
+
+    def __post_init__(self) -> None:
+        if self.max_batch < 1:
+            raise ValueError(f"max_batch (--max-batch) must be at least 1, got {self.max_batch}: "
+                             "a worker taking no samples per batch never applies any")
 
 
 def settle_heap() -> None:
@@ -465,13 +470,20 @@ class MapperService:
 
 
 def run_mapper(settings: MapperSettings, config: zenoh.Config) -> int:
-    """Run until SIGINT/SIGTERM; closes the session and the database cleanly."""
+    """Run until SIGINT/SIGTERM; closes the session and the database cleanly. Returns 2 at once
+    when the database cannot be the map (not SQLite, another program's or kind's file, a corrupt
+    one, another resolution) or the settings are impossible."""
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     zenoh.init_log_from_env_or("error")
     with zenoh.open(config) as session:
-        service = MapperService(session, settings).start()
+        try:
+            service = MapperService(session, settings)
+        except (StoreError, sqlite3.Error, ValueError) as exc:  # the file or the settings, named: no traceback
+            log.error("cannot open the map %s: %s", settings.db_path, exc)
+            return 2
+        service.start()
         try:
             stop.wait()
         finally:

@@ -24,6 +24,7 @@ from schemas.map import DriftSettings
 from services.mapper.grid import CellState, TerrainGrid
 from services.mapper.mapstate import BatchResult, MapState, Progress
 from services.mapper.runstats import GroupAccumulator, RunAccumulator
+from services.sqlite_file import MAP_APPLICATION_ID, open_owned, schema_layout
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -53,12 +54,15 @@ class StoreError(RuntimeError):
 
 
 class MapStore:
-    """The database of one map. Not thread-safe: the mapper's single worker owns it."""
+    """The database of one map. Not thread-safe: the mapper's single worker owns it. Opening a file
+    that is not a map (another program's, a robot's outbox) raises ``ForeignDatabaseError`` and
+    leaves it unchanged (`services.sqlite_file`)."""
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
+        self.db = open_owned(self.path, MAP_APPLICATION_ID, schema_layout(SCHEMA),
+                             added_columns={"progress": frozenset({"above"})})
         self.db.execute("PRAGMA journal_mode=WAL")
         self.db.execute("PRAGMA synchronous=NORMAL")
         self.db.executescript(SCHEMA)
@@ -79,6 +83,7 @@ class MapStore:
         if "resolution_m" in meta and float(meta["resolution_m"]) != resolution_m:
             raise StoreError(f"{self.path}: the map has resolution {meta['resolution_m']} m, not {resolution_m} m")
         if not meta:
+            TerrainGrid(resolution_m, tile_size_cells=tile_size_cells, prior_count=prior_count)  # refuses bad settings
             with self.db:
                 self.db.execute("BEGIN")
                 self.db.executemany("INSERT INTO meta VALUES (?, ?)", [

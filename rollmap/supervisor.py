@@ -29,6 +29,18 @@ def free_tcp_port() -> int:
         return sock.getsockname()[1]
 
 
+def tcp_port_in_use(port: int) -> bool:
+    """Whether something already listens on 127.0.0.1:port: a child started on it would fail, while
+    waiting for the port to open would find the other listener and take it for the child."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a port in TIME_WAIT is free
+        try:
+            sock.bind(("127.0.0.1", port))
+        except OSError:
+            return True
+        return False
+
+
 def rollmap_command(*args: str) -> list[str]:
     """The argv that runs one ``rollmap`` subcommand with this interpreter."""
     return [sys.executable, "-m", "rollmap.cli", *args]

@@ -1,8 +1,9 @@
-"""Fixtures shared by every test folder that runs real processes.
+"""Fixtures shared by every test folder.
 
 - ``free_port``: a TCP port on 127.0.0.1 that nothing listens on.
 - ``service_children``: the supervised child processes of one test, stopped in reverse order when
   it ends, with their logs printed when the test failed.
+- ``parse_error``: the message with which the ``rollmap`` argument parser refuses a command line.
 """
 
 from __future__ import annotations
@@ -27,6 +28,20 @@ def service_children(request):
         child.stop(timeout_s=10.0)
         if failed:
             print(f"----- log of {child.name} -----\n{child.log_tail(6000)}")
+
+
+@pytest.fixture
+def parse_error(capsys):
+    """``parse_error(argv)``: ``rollmap argv`` is refused while parsing (exit 2); its stderr."""
+    from rollmap.cli import main
+
+    def refused(argv: list[str]) -> str:
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 2
+        return capsys.readouterr().err
+
+    return refused
 
 
 @pytest.hookimpl(hookwrapper=True)

@@ -16,6 +16,8 @@ import json
 import sys
 from pathlib import Path
 
+from rollmap.argtypes import positive_float
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -42,7 +44,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--label", required=True, help="terrain name to store the signature under")
     t.add_argument("--profile", type=Path, required=True, help="robot profile TOML (with identified friction)")
     t.add_argument("--library", type=Path, required=True, help="terrain library TOML (created if missing)")
-    t.add_argument("--window-s", type=float, default=5.0, help="steady window length [s] (default 5)")
+    t.add_argument("--window-s", type=positive_float, default=5.0, help="steady window length [s] (default 5)")
     t.add_argument("--json", action="store_true", help="print the signature as JSON")
     t.set_defaults(func=run_terrain)
 

@@ -17,6 +17,8 @@ import argparse
 import json
 import sys
 
+from rollmap.argtypes import positive_int
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("dataset", help="evaluate terrain classification on real-robot wheel logs")
@@ -27,7 +29,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--protocol", choices=("published", "grouped", "both"), default="both")
     evaluate.add_argument("--folds", type=int, default=5, help="cross-validation folds (default 5)")
     evaluate.add_argument("--seed", type=int, default=0, help="seed of the fold shuffles and the classifier")
-    evaluate.add_argument("--max-runs-per-terrain", type=int, default=None, help="use only the first N runs of each terrain")
+    evaluate.add_argument("--max-runs-per-terrain", type=positive_int, default=None, help="use only the first N runs of each terrain")
     evaluate.add_argument("--json", action="store_true", help="print the report as one JSON object (last line)")
     evaluate.set_defaults(func=run)
 

@@ -14,6 +14,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from rollmap.argtypes import positive_float
+
 PATH_RATE_HZ = 20.0
 
 
@@ -28,7 +30,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--profile", type=Path, default=None,
                    help="robot profile TOML (default: the shipped paper_ddr.toml)")
     p.add_argument("--json", action="store_true", help="write one JSON object instead of a table")
-    p.add_argument("--window-s", type=float, default=None,
+    p.add_argument("--window-s", type=positive_float, default=None,
                    help="cut straights into windows of at most this many seconds "
                    "(default: one window per straight, as in the paper's analysis)")
     p.add_argument("--library", type=Path, default=None,
@@ -36,7 +38,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "and 'unknown'); windows are then the classifier's 5 s steady windows unless --window-s")
     p.add_argument("--method", choices=("rich", "paper"), default="rich",
                    help="classifier with --library: the rich spectral model or the paper's C_r + cutoff")
-    p.add_argument("--path-rate-hz", type=float, default=PATH_RATE_HZ,
+    p.add_argument("--path-rate-hz", type=positive_float, default=PATH_RATE_HZ,
                    help=f"rate of the path in the JSON output (default {PATH_RATE_HZ:g} Hz)")
     p.set_defaults(func=run)
 

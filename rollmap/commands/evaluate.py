@@ -104,6 +104,7 @@ def evaluate(api_url: str, world_path: str | None, terrains_path: str | None = N
 
     world = load_world(world_path)
     catalogue = load_terrains(terrains_path)
+    world.compile(catalogue)  # an unknown terrain is an error naming the region, before the API is asked
     wx0, wy0, wx1, wy1 = world_bounds(world)
     with httpx.Client(base_url=api_url, timeout=30.0) as client:
         resp = client.get("/v1/map")
@@ -139,7 +140,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    score = evaluate(args.api, args.world, args.terrains)
+    import sys
+
+    import httpx
+
+    try:
+        score = evaluate(args.api, args.world, args.terrains)
+    except ValueError as exc:  # the world or terrain file (named in the message)
+        print(f"rollmap evaluate: {exc}", file=sys.stderr)
+        return 2
+    except (httpx.HTTPError, RuntimeError) as exc:  # no API at --api, or it failed to answer
+        print(f"rollmap evaluate: --api {args.api}: {exc}", file=sys.stderr)
+        return 1
     if not args.json:
         print(f"cells mapped: {score.cells_mapped} ({score.cells_unknown} more still unknown)")
         print(f"cell accuracy: {100 * score.cell_accuracy:.2f} %   coverage: {100 * score.coverage:.2f} %")

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import argparse
 
+from rollmap.argtypes import non_negative_float, positive_float
+
 
 def _triple(text: str) -> tuple[float, float, float]:
     parts = text.split(",")
@@ -58,14 +60,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="generated mission: lawnmower lanes over --area, or random straights in it")
     p.add_argument("--area", type=_bounds, default=None,
                    help="x0,y0,x1,y1 the generated mission covers (default: the world's regions' bounds)")
-    p.add_argument("--speed", type=float, default=0.5, help="generated mission speed, m/s (default 0.5)")
-    p.add_argument("--lane-spacing", type=float, default=4.0, help="lawnmower lane spacing, m (default 4)")
+    p.add_argument("--speed", type=positive_float, default=0.5, help="generated mission speed, m/s (default 0.5)")
+    p.add_argument("--lane-spacing", type=positive_float, default=4.0, help="lawnmower lane spacing, m (default 4)")
     p.add_argument("--start-pose", type=_triple, default=None,
                    help="x,y,yaw: map->odom, the start pose in the map (default: where the generated "
                    "mission starts; 0,0,0 with --mission)")
-    p.add_argument("--duration", type=float, default=None,
+    p.add_argument("--duration", type=positive_float, default=None,
                    help="robot-time seconds to run (default: the whole mission or log; generated missions 600 s)")
-    p.add_argument("--time-scale", type=float, default=1.0,
+    p.add_argument("--time-scale", type=non_negative_float, default=1.0,
                    help="robot seconds per wall second (default 1 = real time; 0 = as fast as possible)")
     p.add_argument("--seed", type=int, default=0, help="twin noise and random mission seed")
     p.add_argument("--library", default=None,
@@ -75,14 +77,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="classification method; none publishes every window as 'unknown'")
     p.add_argument("--smooth", action="store_true",
                    help="smooth labels along the path (HMM forward filter; lags at terrain boundaries)")
-    p.add_argument("--window-s", type=float, default=None,
+    p.add_argument("--window-s", type=positive_float, default=None,
                    help="steady window length for observations, s (default 2.5; match the library's)")
-    p.add_argument("--pose-rate", type=float, default=20.0, help="pose publications per robot second (default 20)")
+    p.add_argument("--pose-rate", type=positive_float, default=20.0, help="pose publications per robot second (default 20)")
     p.add_argument("--outbox", default=None, metavar="PATH",
                    help="durable outbox SQLite file: observations are stored here before publishing and kept "
                    "until the mapper acknowledges them, also across restarts (default "
                    "./rollmap-data/outbox/ID.sqlite)")
-    p.add_argument("--drain-timeout", type=float, default=30.0, metavar="S",
+    p.add_argument("--drain-timeout", type=non_negative_float, default=30.0, metavar="S",
                    help="at the end of the run, wait up to S seconds for the mapper to acknowledge the outbox "
                    "(default 30; a second Ctrl-C stops waiting); what stays pending is kept for the next start")
     add_metrics_args(p)

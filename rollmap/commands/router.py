@@ -25,6 +25,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import logging
+    import os
     import signal
     import threading
 
@@ -32,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
 
     from services.logging_setup import configure_from_args
     from services.process_metrics import MetricsEndpoint
-    from services.zenoh_config import config_from_args
+    from services.zenoh_config import CONFIG_ENV, DEFAULT_ENDPOINT, config_from_args
 
     configure_from_args("router", args)
     log = logging.getLogger("rollmap.router")
@@ -53,6 +54,11 @@ def run(args: argparse.Namespace) -> int:
             log.info("router stopping")
     except OSError as exc:
         print(f"rollmap router: {exc}")
+        return 2
+    except zenoh.ZError as exc:  # an endpoint it cannot listen on (bad port, address in use), a bad config
+        config_file = args.zenoh_config or os.environ.get(CONFIG_ENV)
+        where = f"Zenoh config {config_file}" if config_file else f"--listen {', '.join(args.listen or [DEFAULT_ENDPOINT])}"
+        print(f"rollmap router: cannot start ({where}): {exc}")
         return 2
     return 0
 

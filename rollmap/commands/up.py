@@ -12,8 +12,12 @@ from __future__ import annotations
 
 import argparse
 
+from rollmap.argtypes import non_negative_float, non_negative_int, positive_float, tcp_port
+
 SERVICES = ("router", "mapper", "api")
 """The fleet's services in start order; robots start after them and stop before them."""
+ROBOT_CONFIG_ERROR = 2
+"""`rollmap robot`'s exit code for a configuration it cannot run with (a bad file or argument)."""
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -25,20 +29,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--robots", type=int, default=5, help="number of simulated robots (default 5)")
+    p.add_argument("--robots", type=non_negative_int, default=5, help="number of simulated robots (default 5)")
     p.add_argument("--world", default=None, help="world TOML the robots drive in (default: the twin's default world)")
-    p.add_argument("--duration", type=float, default=None,
+    p.add_argument("--duration", type=positive_float, default=None,
                    help="wall seconds to run, then shut down (default: until Ctrl-C)")
-    p.add_argument("--api-port", type=int, default=8080, help="HTTP port of the API (default 8080)")
-    p.add_argument("--router-port", type=int, default=7447, help="Zenoh router port on 127.0.0.1 (default 7447)")
+    p.add_argument("--api-port", type=tcp_port, default=8080, help="HTTP port of the API (default 8080)")
+    p.add_argument("--router-port", type=tcp_port, default=7447, help="Zenoh router port on 127.0.0.1 (default 7447)")
     p.add_argument("--data-dir", default="./rollmap-data", help="map database and logs (default ./rollmap-data)")
-    p.add_argument("--time-scale", type=float, default=1.0,
+    p.add_argument("--time-scale", type=non_negative_float, default=1.0,
                    help="robot seconds per wall second for the simulated robots (default 1 = real time)")
-    p.add_argument("--speed", type=float, default=0.5, help="robots' cruise speed, m/s (default 0.5)")
+    p.add_argument("--speed", type=positive_float, default=0.5, help="robots' cruise speed, m/s (default 0.5)")
     p.add_argument("--seed", type=int, default=0, help="base seed of the robots' twins (robot k uses seed+k)")
     p.add_argument("--library", default=None, help="terrain library TOML the robots classify with "
                    "(default: the shipped fleet library, 2.5 s windows)")
-    p.add_argument("--window-s", type=float, default=None,
+    p.add_argument("--window-s", type=positive_float, default=None,
                    help="robots' steady window length, s (default 2.5; match the library's)")
     p.add_argument("--secure", action="store_true",
                    help="Zenoh authentication and access control with credentials kept in DATA_DIR/secrets "
@@ -48,16 +52,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def fleet_plan(args) -> list[tuple[str, list[str]]]:
-    """(name, argv) of every process, in start order: router, mapper, api, robots."""
+    """(name, argv) of every process, in start order: router, mapper, api, robots.
+
+    The world (against the terrain catalogue the robots use) and the library are read here, before
+    anything starts: a bad one raises ValueError naming the file and field, where it would
+    otherwise make every robot exit after the router, mapper and API are already up.
+    """
     from pathlib import Path
 
     from rollmap.supervisor import rollmap_command
     from services.estimator.fleet_missions import fleet_strips, world_bounds
-    from services.estimator.twin import load_world
+    from services.estimator.library import load_library
+    from services.estimator.twin import load_terrains, load_world
     from services.security import SecretsLayout, robot_user
 
-    if args.robots < 0:
-        raise SystemExit("rollmap up: --robots must be >= 0")
+    world = load_world(args.world)
+    world.compile(load_terrains())
+    strips = fleet_strips(world_bounds(world), args.robots)
+    if args.library is not None:
+        load_library(args.library)
     endpoint = f"tcp/127.0.0.1:{args.router_port}"
     data = Path(args.data_dir)
     secrets = SecretsLayout(data / "secrets") if getattr(args, "secure", False) else None
@@ -72,9 +85,8 @@ def fleet_plan(args) -> list[tuple[str, list[str]]]:
         ("api", rollmap_command("api", "--connect", endpoint, "--host", "127.0.0.1", "--port", str(args.api_port),
                                 *auth("api"))),
     ]
-    world = load_world(args.world)
     mission_s = 600.0 if args.duration is None else args.duration * max(args.time_scale, 1.0) + 10.0
-    for k, (x0, y0, x1, y1) in enumerate(fleet_strips(world_bounds(world), args.robots), start=1):
+    for k, (x0, y0, x1, y1) in enumerate(strips, start=1):
         argv = rollmap_command(
             "robot", "--id", f"r{k}", "--connect", endpoint, f"--area={x0},{y0},{x1},{y1}",
             "--speed", str(args.speed), "--duration", str(mission_s), "--time-scale", str(args.time_scale),
@@ -91,17 +103,32 @@ def fleet_plan(args) -> list[tuple[str, list[str]]]:
     return plan
 
 
+def _robots(children: dict) -> list:
+    """The robot children (every child that is not one of the SERVICES), in start order."""
+    return [c for name, c in children.items() if name not in SERVICES]
+
+
 def run(args: argparse.Namespace) -> int:
     import logging
     import signal
+    import sys
     import threading
     import time
     from pathlib import Path
 
-    from rollmap.supervisor import Child, ChildFailed, stop_together
+    from rollmap.supervisor import Child, ChildFailed, stop_together, tcp_port_in_use
     from services.logging_setup import configure_from_args
 
     configure_from_args("up", args)
+    try:
+        plan = fleet_plan(args)
+    except ValueError as exc:
+        print(f"rollmap up: {exc}", file=sys.stderr)
+        return 2
+    for flag, port in (("--router-port", args.router_port), ("--api-port", args.api_port)):
+        if tcp_port_in_use(port):
+            print(f"rollmap up: {flag} {port}: another process already listens on 127.0.0.1:{port}", file=sys.stderr)
+            return 2
     if args.secure:
         import os
 
@@ -123,7 +150,7 @@ def run(args: argparse.Namespace) -> int:
     status = 0
     reported: set[str] = set()
     try:
-        for name, argv in fleet_plan(args):
+        for name, argv in plan:
             if stop.is_set():
                 break
             child = children[name] = Child(name, argv, logs / f"{name}.log").start()
@@ -148,16 +175,25 @@ def run(args: argparse.Namespace) -> int:
                     log.error("robot %s exited with %s:\n%s", name, child.proc.returncode, child.log_tail())
                 else:
                     log.info("robot %s finished its mission", name)
+            robots = _robots(children)
+            if robots and all(c.proc.poll() == ROBOT_CONFIG_ERROR for c in robots):
+                log.error("every robot exited on its configuration (exit code %d); stopping the fleet",
+                          ROBOT_CONFIG_ERROR)
+                status = 2
+                break
             stop.wait(0.5)
     except ChildFailed as exc:
         log.error("%s", exc)
         status = 1
     finally:
-        robots = [c for name, c in children.items() if name not in SERVICES]
-        exits = stop_together(robots, timeout_s=10.0)
+        exits = stop_together(_robots(children), timeout_s=10.0)
         for name in reversed(SERVICES):  # the API, then the mapper, then the router
             if name in children:
                 exits[name] = children[name].stop(timeout_s=10.0)
         log.info("stopped: exit codes %s", exits)
-        print(f"rollmap up: stopped; the map is kept in {data / 'map.sqlite'}", flush=True)
+        map_path = data / "map.sqlite"
+        if map_path.exists():
+            print(f"rollmap up: stopped; the map is kept in {map_path}", flush=True)
+        else:
+            print(f"rollmap up: stopped before the mapper wrote a map ({map_path})", flush=True)
     return status

@@ -36,6 +36,15 @@ def _straight_time_s(distance_m: float, speed_mps: float, accel_mps2: float) -> 
     return distance_m / speed_mps + speed_mps / accel_mps2
 
 
+def _require_positive(**values: float) -> None:
+    """Missions are filled straight by straight until ``duration_s``: a speed, rate or spacing that
+    is not a finite positive number would give no time per straight (or negative time), so the
+    mission would grow without end; refuse it here, naming the parameter."""
+    for name, value in values.items():
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a finite number > 0, got {value}")
+
+
 def lawnmower_mission(
     strip: Bounds,
     *,
@@ -47,6 +56,8 @@ def lawnmower_mission(
     yaw_rate_radps: float = 1.0,
 ) -> tuple[Mission, tuple[float, float, float]]:
     """Lanes along x across ``strip``, starting at its south-west corner heading east."""
+    _require_positive(speed_mps=speed_mps, lane_spacing_m=lane_spacing_m, duration_s=duration_s,
+                      accel_mps2=accel_mps2, yaw_rate_radps=yaw_rate_radps)
     x0, y0, x1, y1 = strip
     lane_m = (x1 - x0) - 2 * margin_m
     height_m = (y1 - y0) - 2 * margin_m
@@ -93,6 +104,8 @@ def random_mission(
     yaw_rate_radps: float = 1.0,
 ) -> Mission:
     """Random turns in place and straights that stay ``margin_m`` inside ``bounds``."""
+    _require_positive(speed_mps=speed_mps, min_straight_m=min_straight_m, duration_s=duration_s,
+                      accel_mps2=accel_mps2, yaw_rate_radps=yaw_rate_radps)
     rng = np.random.default_rng(seed)
     x0, y0, x1, y1 = bounds[0] + margin_m, bounds[1] + margin_m, bounds[2] - margin_m, bounds[3] - margin_m
     x, y, yaw = start_pose
@@ -139,7 +152,7 @@ def _room_along(x: float, y: float, heading: float, box: Bounds) -> float:
 def world_bounds(world) -> Bounds:
     """The box around a world's regions (its default terrain extends without bound)."""
     if not world.regions:
-        raise ValueError(f"{world.source or 'world'}: the world has no regions, so it has no bounds")
+        raise ValueError(f"{world.source or 'world'}: field 'region': the world has no regions, so it has no bounds")
     pts = np.concatenate([poly for _, poly in world.regions])
     return float(pts[:, 0].min()), float(pts[:, 1].min()), float(pts[:, 0].max()), float(pts[:, 1].max())
 

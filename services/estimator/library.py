@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import tomli_w
 from pydantic import Field, model_validator
 
@@ -77,6 +78,9 @@ class TerrainLibrary(Strict):
                 raise ValueError(f"terrains.{name}.feature_mean has {len(sig.feature_mean)} values, feature_names has {k}")
             if len(sig.feature_cov) != k or any(len(row) != k for row in sig.feature_cov):
                 raise ValueError(f"terrains.{name}.feature_cov must be {k}x{k}")
+            problem = _not_a_covariance(np.array(sig.feature_cov, dtype=float))
+            if problem:
+                raise ValueError(f"terrains.{name}.feature_cov is not a covariance matrix: {problem}")
         return self
 
     def with_terrain(self, name: str, signature: TerrainSignature) -> "TerrainLibrary":
@@ -89,6 +93,22 @@ class TerrainLibrary(Strict):
     def without(self, name: str) -> "TerrainLibrary":
         """The library with one terrain left out (to test that it is then called unknown)."""
         return self.model_copy(update={"terrains": {k: v for k, v in self.terrains.items() if k != name}})
+
+
+def _not_a_covariance(cov: np.ndarray) -> str:
+    """Why ``cov`` cannot be a sample covariance ('' when it can), so the classifier never takes the
+    log of a negative density. Positive semi-definite suffices: a terrain calibrated from fewer
+    windows than features has a singular covariance, which the classifier shrinks toward the pooled one.
+    """
+    scale = float(np.abs(cov).max(initial=0.0))
+    if np.any(np.diag(cov) <= 0):
+        return "a variance on the diagonal is not > 0"
+    if np.any(np.abs(cov - cov.T) > 1e-9 * scale):
+        return "it is not symmetric"
+    lowest = float(np.linalg.eigvalsh(cov).min())
+    if lowest < -1e-9 * scale:
+        return f"it is not positive semi-definite (eigenvalue {lowest:.3g})"
+    return ""
 
 
 class LibraryError(DataFileError):

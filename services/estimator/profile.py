@@ -5,8 +5,8 @@ counts into torques (eq. (7), Fig. 4), poses (eq. (16)-(18)) and C_r (eq. (6)).
 The optional ``[twin]`` section describes how the digital twin's plant differs
 from the nominal values; the estimator never reads it.
 
-Validation is strict (unknown keys are rejected) so a typo in a profile is an
-error that names the field, not a silently ignored constant.
+Validation is strict (unknown keys are rejected, every number must be finite) so a typo
+in a profile is an error that names the field, not a silently ignored constant.
 """
 
 from __future__ import annotations
@@ -67,12 +67,16 @@ class Friction(_Strict):
 
 
 class Twin(_Strict):
-    """The digital twin's plant: where the real robot departs from the nominal profile."""
+    """The digital twin's plant: where the real robot departs from the nominal profile.
+
+    An error fraction of -1 or less would make the plant's torque constant or rotor inertia zero
+    or negative (the twin would then drive nowhere, or backwards), so it is refused here.
+    """
 
     friction_left: Friction = Friction()
     friction_right: Friction = Friction()
-    torque_constant_error_frac: float = 0.0
-    rotor_inertia_error_frac: float = 0.0
+    torque_constant_error_frac: float = Field(default=0.0, gt=-1)
+    rotor_inertia_error_frac: float = Field(default=0.0, gt=-1)
     current_lag_time_constant_s: float = Field(default=0.0004, ge=0)
     current_noise_a_rms: float = Field(default=0.0, ge=0)
     eccentricity_torque_left_nm: float = Field(default=0.0, ge=0)

@@ -100,6 +100,58 @@ def test_library_round_trip_and_errors_name_the_field(tmp_path):
         lib.with_terrain("unknown", _sig(0.03))
 
 
+def _library_file(tmp_path, changes):
+    """A two-terrain library written as TOML with ``changes`` ((key path, value) pairs) in its grass terrain."""
+    import tomli_w
+
+    lib = TerrainLibrary(feature_names=["log_cr", "log_cutoff_hz", "log_texture_frac", "log_band_ratio"])
+    doc = lib.with_terrain("tar_road", _sig(0.02)).with_terrain("grass", _sig(0.07)).model_dump(exclude_none=True)
+    for keys, value in changes:
+        table = doc["terrains"]["grass"]
+        for key in keys[:-1]:
+            table = table[key]
+        table[keys[-1]] = value
+    path = tmp_path / "lib.toml"
+    path.write_text(tomli_w.dumps(doc))
+    return path
+
+
+NOT_A_COVARIANCE = r"lib\.toml: .*terrains\.grass\.feature_cov is not a covariance matrix: "
+
+
+@pytest.mark.parametrize(("changes", "message"), [
+    ([(("feature_mean", 0), math.nan)],
+     r"lib\.toml: field 'terrains\.grass\.feature_mean\.0': Input should be a finite number"),
+    ([(("cr_mean",), math.inf)], r"lib\.toml: field 'terrains\.grass\.cr_mean': Input should be a finite number"),
+    ([(("feature_cov", 1, 1), -0.02)], NOT_A_COVARIANCE + "a variance on the diagonal is not > 0"),
+    ([(("feature_cov", 0, 1), 0.005)], NOT_A_COVARIANCE + "it is not symmetric"),
+    # variances 0.01 and 0.02 with covariance 0.1 (a correlation of 7): an eigenvalue of -0.085
+    ([(("feature_cov", 0, 1), 0.1), (("feature_cov", 1, 0), 0.1)],
+     NOT_A_COVARIANCE + r"it is not positive semi-definite \(eigenvalue -0\.085"),
+])
+def test_library_with_a_non_finite_number_or_a_non_covariance_names_the_file_and_key(tmp_path, changes, message):
+    with pytest.raises(LibraryError, match=message):
+        load_library(_library_file(tmp_path, changes))
+
+
+def test_a_singular_covariance_from_fewer_windows_than_features_loads_and_classifies(tmp_path):
+    import tomli_w
+
+    from services.estimator.classify import RICH_FEATURES, gaussian_classes
+    from services.estimator.fleet_library import FLEET_LIBRARY
+
+    # the fewest windows `calibrate terrain` takes (3) give a covariance of rank 2 over six features
+    x = np.random.default_rng(0).normal(size=(3, len(RICH_FEATURES)))
+    singular = np.cov(x, rowvar=False)
+    assert np.linalg.matrix_rank(singular) == 2
+    doc = load_library(FLEET_LIBRARY).model_dump(exclude_none=True)
+    doc["terrains"]["gravel"].update(feature_cov=singular.tolist(), n_windows=3)
+    path = tmp_path / "few.toml"
+    path.write_text(tomli_w.dumps(doc))
+    classes = gaussian_classes(load_library(path), "rich")
+    assert np.all(np.isfinite(classes.log_dets)) and "gravel" in classes.names
+
+
 def test_profile_friction_rewrite_keeps_comments_and_validates(tmp_path):
     from services.estimator.calibration import profile_text_with_friction
     from services.estimator.profile import DEFAULT_PROFILE, load_profile

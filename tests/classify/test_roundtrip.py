@@ -114,7 +114,7 @@ def test_friction_calibration_recovers_the_twin_plant(tmp_path, capsys):
             assert getattr(got, term) == pytest.approx(getattr(truth, term), rel=0.05), (wheel, term)
 
 
-def test_bad_inputs_are_named_and_change_nothing(tmp_path, capsys, library_path):
+def test_bad_inputs_are_named_and_change_nothing(tmp_path, capsys, parse_error, library_path):
     bad = tmp_path / "bad.csv"
     bad.write_text("time_s,current_ref_left_a,current_ref_right_a,encoder_left_counts,encoder_right_counts\n"
                    "0.0,0.1,0.1,0,0\n0.0005,abc,0.1,1,1\n")
@@ -126,6 +126,9 @@ def test_bad_inputs_are_named_and_change_nothing(tmp_path, capsys, library_path)
     assert main(["calibrate", "terrain", "--label", "unknown", "--profile", str(DEFAULT_PROFILE),
                  "--library", str(library_path), str(bad)]) == 2
     assert "reserved" in capsys.readouterr().out
+    assert "argument --window-s: must be a finite number > 0, got '0'" in parse_error(
+        ["calibrate", "terrain", "--label", "tar_road", "--profile", str(DEFAULT_PROFILE),
+         "--library", str(library_path), "--window-s", "0", str(bad)])
     assert library_path.read_text() == before
 
 

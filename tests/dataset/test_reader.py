@@ -120,3 +120,14 @@ def test_load_dataset_counts_bad_files_and_reads_row_labels(tmp_path):
     (mixed,) = dataset.mixed
     assert mixed.terrain is None and list(mixed.row_labels[18:22]) == ["SNOW", "SNOW", "", ""]
     assert np.all(np.diff(mixed.time_s) > 0)
+
+
+def test_max_runs_per_terrain_keeps_the_first_runs_and_refuses_counts_below_one(tmp_path, parse_error):
+    for k in range(3):
+        write_csv(tmp_path / "ICE" / f"pro_0{k}.csv", HEADER, wheel_rows(40))
+    dataset = load_dataset(tmp_path, load_mapping(), max_runs_per_terrain=2)
+    assert [r.run_id for r in dataset.runs] == ["ICE/pro_00", "ICE/pro_01"]
+    with pytest.raises(ValueError, match="max_runs_per_terrain must be >= 1, got -1"):
+        load_dataset(tmp_path, load_mapping(), max_runs_per_terrain=-1)  # [:-1] would drop only the last file
+    assert "argument --max-runs-per-terrain: must be a whole number > 0, got '-1'" in parse_error(
+        ["dataset", "evaluate", str(tmp_path), "--max-runs-per-terrain", "-1"])

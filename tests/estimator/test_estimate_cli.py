@@ -87,6 +87,64 @@ def test_wrong_profile_field_names_file_and_field(tmp_path, log_csv, capsys):
     assert str(profile) in err and "body.mass_kg" in err
 
 
+@pytest.mark.parametrize(("line", "edited", "key", "problem"), [
+    ("mass_kg = 12.0", "mass_kg = inf", "body.mass_kg", "a finite number"),
+    ("gear_ratio = 19.0  ", "gear_ratio = inf  ", "motor.left.gear_ratio", "a finite number"),
+    ("wheel_radius_m = 0.075", "wheel_radius_m = inf", "body.wheel_radius_m", "a finite number"),
+    ("torque_constant_error_frac = 0.0", "torque_constant_error_frac = nan", "twin.torque_constant_error_frac",
+     "a finite number"),
+    ("torque_constant_error_frac = 0.0", "torque_constant_error_frac = -1.0", "twin.torque_constant_error_frac",
+     "greater than -1"),
+    ("rotor_inertia_error_frac = 0.05", "rotor_inertia_error_frac = -1.5", "twin.rotor_inertia_error_frac",
+     "greater than -1"),
+])
+def test_non_finite_profile_values_and_error_fractions_of_minus_one_name_file_and_key(
+        tmp_path, log_csv, capsys, line, edited, key, problem):
+    text = DEFAULT_PROFILE.read_text()
+    assert line in text
+    profile = tmp_path / "bad_profile.toml"
+    profile.write_text(text.replace(line, edited, 1))
+    assert main(["estimate", str(log_csv), "--profile", str(profile)]) == 2
+    err = capsys.readouterr().err
+    assert f"{profile}: field '{key}': Input should be {problem}" in err
+
+
+def test_a_profile_that_is_a_directory_or_not_utf8_names_the_file(tmp_path, log_csv, capsys):
+    (tmp_path / "dir.toml").mkdir()
+    assert main(["estimate", str(log_csv), "--profile", str(tmp_path / "dir.toml")]) == 2
+    assert f"{tmp_path / 'dir.toml'}: cannot read: Is a directory" in capsys.readouterr().err
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(b"name = \"x\"\n\xff\n")
+    assert main(["estimate", str(log_csv), "--profile", str(binary)]) == 2
+    assert f"{binary}: not a text file (TOML is UTF-8): byte 11 is not UTF-8" in capsys.readouterr().err
+
+
+def test_a_library_with_nan_is_refused_before_any_window_is_labelled(tmp_path, log_csv, capsys):
+    import tomllib
+
+    import tomli_w
+
+    from services.estimator.fleet_library import FLEET_LIBRARY
+
+    doc = tomllib.loads(FLEET_LIBRARY.read_text())
+    doc["terrains"]["gravel"]["feature_mean"][0] = float("nan")
+    library = tmp_path / "nan.toml"
+    library.write_text(tomli_w.dumps(doc))
+    assert main(["estimate", str(log_csv), "--library", str(library), "--window-s", "2.5"]) == 2
+    captured = capsys.readouterr()
+    assert f"{library}: field 'terrains.gravel.feature_mean.0': Input should be a finite number" in captured.err
+    assert "(nan)" not in captured.out
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--window-s", "0"], "argument --window-s: must be a finite number > 0, got '0'"),
+    (["--window-s", "-2.5"], "argument --window-s: must be a finite number > 0, got '-2.5'"),
+    (["--path-rate-hz", "nan"], "argument --path-rate-hz: must be a finite number > 0, got 'nan'"),
+])
+def test_out_of_range_numbers_are_refused_naming_the_argument(log_csv, parse_error, argv, message):
+    assert message in parse_error(["estimate", str(log_csv), *argv])
+
+
 def test_profile_with_another_sample_period_rejects_the_log(tmp_path, log_csv, capsys):
     profile = tmp_path / "slow.toml"
     profile.write_text(DEFAULT_PROFILE.read_text().replace("sample_period_s = 0.0005", "sample_period_s = 0.001"))

@@ -105,6 +105,36 @@ def test_random_straights_stay_inside_the_bounds():
     assert np.hypot(truth.x_m[-1], truth.y_m[-1]) > 1.0  # it went somewhere
 
 
+@pytest.mark.parametrize(("kwargs", "message"), [
+    ({"speed_mps": -0.5}, "speed_mps must be a finite number > 0, got -0.5"),
+    ({"speed_mps": 0.0}, "speed_mps must be a finite number > 0, got 0.0"),
+    ({"lane_spacing_m": 0.0}, "lane_spacing_m must be a finite number > 0, got 0.0"),
+    ({"duration_s": math.inf}, "duration_s must be a finite number > 0, got inf"),
+])
+def test_lawnmower_refuses_a_speed_or_spacing_that_would_never_fill_the_duration(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        lawnmower_mission((-20.0, -12.0, 20.0, -4.0), **{"duration_s": 5.0, **kwargs})
+
+
+def test_random_straights_refuse_a_negative_speed():
+    from services.estimator.fleet_missions import random_mission
+
+    with pytest.raises(ValueError, match="speed_mps must be a finite number > 0, got -0.5"):
+        random_mission((-10.0, -10.0, 10.0, 10.0), (0.0, 0.0, 0.0), seed=4, speed_mps=-0.5, duration_s=5.0)
+
+
+@pytest.mark.parametrize("flag", ["--speed", "--lane-spacing", "--duration", "--window-s", "--pose-rate"])
+def test_robot_refuses_zero_negative_and_non_finite_numbers_naming_the_argument(parse_error, flag):
+    for value in ("0", "-0.5", "nan", "inf"):
+        assert f"argument {flag}: must be a finite number > 0, got '{value}'" in parse_error(
+            ["robot", "--id", "r1", flag, value])
+
+
+@pytest.mark.parametrize("flag", ["--time-scale", "--drain-timeout"])
+def test_robot_refuses_negative_times_naming_the_argument(parse_error, flag):
+    assert f"argument {flag}: must be a finite number >= 0, got '-1'" in parse_error(["robot", "--id", "r1", flag, "-1"])
+
+
 def _scrape(port: int) -> dict[str, float]:
     """GET /metrics of a service; {metric name: value} summed over label sets (0 if it fails)."""
     try:

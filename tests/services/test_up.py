@@ -9,13 +9,17 @@ with the map kept. Robots run at 4x real time so the whole run stays near one mi
 from __future__ import annotations
 
 import json
+import os
 import re
+import socket
 import sqlite3
 import subprocess
 import time
 
 import httpx
+import pytest
 
+from rollmap.cli import main
 from rollmap.supervisor import Child, free_tcp_port, rollmap_command, wait_until
 from services.estimator.outbox import Outbox
 
@@ -70,3 +74,101 @@ def test_up_five_robots_map_the_default_world(tmp_path):
         assert box.pending_runs() == {}, f"r{k}"
         box.close()
 
+
+
+def _up(tmp_path, *argv, env=None, timeout_s=60):
+    """``rollmap up`` on free ports with its data in tmp_path; the finished process."""
+    ports = ["--api-port", str(free_tcp_port()), "--router-port", str(free_tcp_port())]
+    return subprocess.run(rollmap_command("up", "--data-dir", str(tmp_path / "data"), *ports, *argv),
+                          capture_output=True, text=True, timeout=timeout_s, env=env)
+
+
+BAD_WORLDS = {
+    "unknown terrain": ('default_terrain = "gravel"\n[[region]]\nterrain = "lava"\n'
+                        "polygon = [[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]]\n",
+                        "field 'region.0.terrain': unknown terrain 'lava'"),
+    "no regions": ('default_terrain = "gravel"\n', "field 'region': the world has no regions"),
+    "missing": (None, "no such file"),
+}
+
+
+@pytest.mark.parametrize("case", BAD_WORLDS)
+def test_up_refuses_a_bad_world_before_starting_anything(tmp_path, case):
+    text, message = BAD_WORLDS[case]
+    world = tmp_path / "world.toml"
+    if text is not None:
+        world.write_text(text)
+    done = _up(tmp_path, "--robots", "2", "--world", str(world))
+    assert done.returncode == 2, done.stderr
+    assert f"rollmap up: {world}: {message}" in done.stderr
+    assert "Traceback" not in done.stderr
+    assert not (tmp_path / "data").exists()  # no router, mapper, API or robot was started
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--speed", "-0.5"], "argument --speed: must be a finite number > 0, got '-0.5'"),
+    (["--router-port", "99999"], "argument --router-port: must be a TCP port, 1 to 65535, got '99999'"),
+    (["--api-port", "0"], "argument --api-port: must be a TCP port, 1 to 65535, got '0'"),
+    (["--duration", "-5"], "argument --duration: must be a finite number > 0, got '-5'"),
+    (["--time-scale", "-1"], "argument --time-scale: must be a finite number >= 0, got '-1'"),
+    (["--window-s", "0"], "argument --window-s: must be a finite number > 0, got '0'"),
+    (["--robots", "-1"], "argument --robots: must be a whole number >= 0, got '-1'"),
+])
+def test_up_refuses_out_of_range_numbers_naming_the_argument(parse_error, argv, message):
+    assert message in parse_error(["up", *argv])
+
+
+def test_up_refuses_a_router_port_another_process_listens_on(tmp_path):
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        done = subprocess.run(rollmap_command("up", "--data-dir", str(tmp_path / "data"), "--router-port", str(port)),
+                              capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2, done.stderr
+    assert f"rollmap up: --router-port {port}: another process already listens on 127.0.0.1:{port}" in done.stderr
+    assert not (tmp_path / "data").exists()
+
+
+def test_up_stops_with_an_error_when_its_router_does_not_start(tmp_path):
+    bad_config = tmp_path / "zenoh.json5"
+    bad_config.write_text("{ listen: ")
+    done = _up(tmp_path, "--robots", "1", env={**os.environ, "ROLLMAP_ZENOH_CONFIG": str(bad_config)})
+    assert done.returncode == 1, done.stdout + done.stderr
+    out = done.stdout + done.stderr
+    assert "router exited with code 2" in out and f"rollmap router: cannot start (Zenoh config {bad_config})" in out
+    assert "stopped: exit codes {'router': 2}" in out  # the mapper, API and robots never started
+    assert "the map is kept" not in out and "stopped before the mapper wrote a map" in out
+    assert not (tmp_path / "data" / "map.sqlite").exists()
+
+
+def test_up_exits_nonzero_when_every_robot_fails_on_its_configuration(tmp_path):
+    import tomllib
+
+    import tomli_w
+
+    from services.estimator.fleet_library import FLEET_LIBRARY
+
+    doc = tomllib.loads(FLEET_LIBRARY.read_text())  # loads, but no classifier can use its features
+    doc["feature_names"] = [f"feature_{k}" for k in range(len(doc["feature_names"]))]
+    library = tmp_path / "renamed.toml"
+    library.write_text(tomli_w.dumps(doc))
+    started = time.monotonic()
+    done = _up(tmp_path, "--robots", "2", "--duration", "120", "--library", str(library))
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert time.monotonic() - started < 60  # it did not idle for the whole --duration
+    out = done.stdout + done.stderr
+    assert "every robot exited on its configuration (exit code 2)" in out
+    assert "'r1': 2, 'r2': 2" in out and "do not match this classifier's" in out
+
+
+def test_evaluate_names_a_bad_world_or_a_missing_api_without_a_traceback(tmp_path, capsys):
+    url = f"http://127.0.0.1:{free_tcp_port()}"
+    for case, (text, message) in BAD_WORLDS.items():
+        world = tmp_path / f"{case.replace(' ', '_')}.toml"
+        if text is not None:
+            world.write_text(text)
+        assert main(["evaluate", "--api", url, "--world", str(world)]) == 2, case
+        assert f"rollmap evaluate: {world}: {message}" in capsys.readouterr().err
+    assert main(["evaluate", "--api", url]) == 1
+    assert f"rollmap evaluate: --api {url}: " in capsys.readouterr().err

@@ -159,6 +159,19 @@ def test_bad_world_file_names_the_field(tmp_path):
         Twin(PROFILE, straight_mission(0.1, 1.0), world=path)
 
 
+def test_a_directory_a_binary_file_or_a_non_finite_number_is_an_error_naming_the_file(tmp_path):
+    (tmp_path / "dir.toml").mkdir()
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(b"\xff\xfe bad")
+    with pytest.raises(TwinFileError, match=r"dir\.toml: cannot read: Is a directory"):
+        load_world(tmp_path / "dir.toml")
+    with pytest.raises(TwinFileError, match=r"binary\.toml: not a text file \(TOML is UTF-8\): byte 0"):
+        load_mission(binary)
+    path = _write(tmp_path, "inf.toml", '[[segment]]\nkind = "straight"\ndistance_m = inf\nspeed_mps = 0.1\n')
+    with pytest.raises(TwinFileError, match=r"inf\.toml: field 'segment\.0\.distance_m': Input should be a finite"):
+        load_mission(path)
+
+
 def test_cli_sim_writes_log_truth_and_run_record(tmp_path, capsys):
     out = tmp_path / "run"
     code = main(["sim", "--straight", "0.3", "--distance", "1.5", "--world", "tar_road", "--seed", "4",

@@ -245,7 +245,13 @@ def load_dataset(
     wheel_radius_m: float | None = None,
     max_runs_per_terrain: int | None = None,
 ) -> Dataset:
-    """Every ``<TERRAIN>/<file_glob>`` run under ``root``; bad files are counted, not fatal."""
+    """Every ``<TERRAIN>/<file_glob>`` run under ``root``; bad files are counted, not fatal.
+
+    ``max_runs_per_terrain`` must be >= 1: sliced with 0 or a negative count, each terrain's list
+    would silently lose its last files instead of keeping its first ones.
+    """
+    if max_runs_per_terrain is not None and max_runs_per_terrain < 1:
+        raise ValueError(f"max_runs_per_terrain must be >= 1, got {max_runs_per_terrain}")
     root = Path(root)
     if not root.is_dir():
         raise DatasetFormatError(f"{root}: not a directory")

@@ -181,11 +181,12 @@ class MapState:
             prog.add(obs.seq)
             prog.last_applied_unix_s = now_unix_s
             result.progress.add(key)
-            new = [label for label in obs.probabilities if label not in known and label not in taken]
-            if new and len(known) + len(taken) + len(new) > MAX_LABELS:
-                result.label_overflow += 1
-                continue
-            taken.update(dict.fromkeys(new))
+            if not obs.probabilities.keys() <= known.keys():  # the common case, every label known, in C
+                new = [label for label in obs.probabilities if label not in known and label not in taken]
+                if len(known) + len(taken) + len(new) > MAX_LABELS:
+                    result.label_overflow += 1
+                    continue
+                taken.update(dict.fromkeys(new))
             prog.observations += 1
             fresh.append(obs)
         result.applied = [(obs.robot_id, obs.run_id, obs.seq) for obs in fresh]

@@ -59,6 +59,7 @@ from services.estimator.logio import (
     CsvRowError,
     LogFormatError,
     check_csv_header,
+    current_detail,
     negative_time_detail,
     parse_csv_row,
     read_rmlog_header,
@@ -256,12 +257,10 @@ class LiveLogDecoder:
             return None
         for name, value in zip(CSV_COLUMNS[1:3], values[1:3]):
             if abs(value) > self.max_current_a:
-                self._reject("current_out_of_range", f"{where}, column '{name}': {self._current_detail(value)}")
+                self._reject("current_out_of_range",
+                             f"{where}, column '{name}': {current_detail(value, self.max_current_a)}")
                 return None
         return values
-
-    def _current_detail(self, value: float) -> str:
-        return f"current reference {value!r} A is beyond the plausible magnitude of {self.max_current_a:g} A"
 
     def _rmlog_rows(self) -> tuple[np.ndarray, np.ndarray]:
         """The good whole rows buffered, and their 1-based row numbers."""
@@ -283,7 +282,8 @@ class LiveLogDecoder:
             else:
                 name = next(c for c in currents if abs(rows[c][i]) > self.max_current_a)
                 self._reject("current_out_of_range",
-                             f"row {first + i + 1}, column '{name}': {self._current_detail(float(rows[name][i]))}")
+                             f"row {first + i + 1}, column '{name}': "
+                             f"{current_detail(float(rows[name][i]), self.max_current_a)}")
         return rows[good], first + 1 + np.flatnonzero(good)
 
     def _split(self, rows: np.ndarray, positions: np.ndarray) -> list[np.ndarray | Discontinuity]:

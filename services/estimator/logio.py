@@ -138,6 +138,12 @@ def negative_time_detail(time_s: float) -> str:
     return f"time {time_s!r} s is negative: robot time starts at 0 s"
 
 
+def current_detail(current_a: float, limit_a: float) -> str:
+    """Why a current reference is refused: beyond ``limit_a`` it is a corrupt value, not a command
+    (``pipeline.current_ref_limit_a``)."""
+    return f"current reference {current_a!r} A is beyond the plausible magnitude of {limit_a:g} A"
+
+
 class _Checker:
     """Semantic checks over consecutive chunks, carrying the last row across chunk edges."""
 
@@ -167,8 +173,8 @@ class _Checker:
                 bad = np.abs(column) > self.max_current_a
                 if bad.any():
                     i = int(np.argmax(bad))
-                    raise LogFormatError(f"{self.path}: {locate(i)}, column '{name}': current reference "
-                                         f"{float(column[i])!r} A is beyond the plausible magnitude of {self.max_current_a:g} A")
+                    raise LogFormatError(f"{self.path}: {locate(i)}, column '{name}': "
+                                         f"{current_detail(float(column[i]), self.max_current_a)}")
         if len(log) == 0:
             return
         times = log.time_s if self.last_time is None else np.concatenate([[self.last_time], log.time_s])

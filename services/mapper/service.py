@@ -298,28 +298,13 @@ class MapperService:
         t0 = time.perf_counter()
         self.pending = len(items)
         self.queue_depth.set(self.pending)
-        observations = [obs for obs in (self.decode(k, p) for k, p in items) if obs is not None]
         try:
-            result = self.state.apply_batch(observations, time.time())
-        except Exception:
-            log.exception("fusing a batch of %d observations failed; not stored, not acknowledged", len(observations))
-            self.rejected.inc(len(observations), reason="internal_error")
-            self._reload()
+            result = self._fuse_and_commit([obs for obs in (self.decode(k, p) for k, p in items) if obs is not None])
+        finally:
             self.pending = 0
             self.queue_depth.set(0)
+        if result is None:
             return BatchResult()
-        try:
-            self.store.commit(self.state, result)
-        except sqlite3.Error as exc:
-            self._commit_failed(exc, result)
-            self.pending = 0
-            self.queue_depth.set(0)
-            return BatchResult()
-        if self.store_error is not None:
-            log.error("map database %s writable again; acknowledging resumes", self.settings.db_path)
-            self.store_error = None
-        self.pending = 0
-        self.queue_depth.set(0)
         self._unpublished.merge(result)
         if result.duplicates:
             self.rejected.inc(result.duplicates, reason="duplicate")
@@ -330,6 +315,26 @@ class MapperService:
         self.applied.inc(len(result.applied))
         self.batch_seconds.observe(time.perf_counter() - t0)
         self.batch_observations.observe(len(items))
+        return result
+
+    def _fuse_and_commit(self, observations: list[TerrainObservation]) -> BatchResult | None:
+        """The batch fused into the map and stored; None when either failed (logged, counted, and
+        the map reloaded from the database, so it holds only what is stored)."""
+        try:
+            result = self.state.apply_batch(observations, time.time())
+        except Exception:
+            log.exception("fusing a batch of %d observations failed; not stored, not acknowledged", len(observations))
+            self.rejected.inc(len(observations), reason="internal_error")
+            self._reload()
+            return None
+        try:
+            self.store.commit(self.state, result)
+        except sqlite3.Error as exc:
+            self._commit_failed(exc, result)
+            return None
+        if self.store_error is not None:
+            log.error("map database %s writable again; acknowledging resumes", self.settings.db_path)
+            self.store_error = None
         return result
 
     def _publish_committed(self) -> None:

@@ -137,13 +137,17 @@ def fit_line(x: np.ndarray, y: np.ndarray) -> LineFit:
 
 
 def window_mean_torque_nm(window) -> float:
-    """Mean rolling torque of both wheels in one window (Fig. 12, 14)."""
-    return 0.5 * (window.left.mean_torque_nm + window.right.mean_torque_nm)
+    """Mean rolling torque of both wheels in one window, opposing the motion (Fig. 12, 14): signed
+    by the direction of travel like C_r (eq. (6)), so that a window driven in reverse gives the
+    same positive resistance as one driven forward."""
+    direction = 1.0 if window.speed_mps >= 0 else -1.0
+    return direction * 0.5 * (window.left.mean_torque_nm + window.right.mean_torque_nm)
 
 
 def speed_groups(speeds_mps: np.ndarray, *, rel_tol: float = 0.1) -> np.ndarray:
-    """Group window speeds that belong to the same commanded speed; returns a group index per window."""
-    s = np.asarray(speeds_mps, dtype=float)
+    """Group window speeds (magnitudes, m/s: the signature does not depend on the direction) that
+    belong to the same commanded speed; returns a group index per window, groups in increasing speed."""
+    s = np.abs(np.asarray(speeds_mps, dtype=float))
     order = np.argsort(s)
     group = np.empty(s.size, dtype=int)
     g, ref = -1, -np.inf
@@ -172,7 +176,7 @@ def terrain_signature(windows: Sequence, *, profile_name: str, rtob_bandwidth_ra
     x = x[rich_ok]
     cr, cutoff = pair[:, 0], pair[:, 1]
     windows = [w for w, ok in zip(windows, rich_ok) if ok]
-    speed = np.array([w.speed_mps for w in windows])
+    speed = np.array([abs(w.speed_mps) for w in windows])
     torque = np.array([window_mean_torque_nm(w) for w in windows])
     groups = speed_groups(speed)
     g_speed = np.array([speed[groups == g].mean() for g in range(groups.max() + 1)])

@@ -7,6 +7,10 @@
 - Eccentricity: the amplitude of the torque component at the wheel rotation frequency (Fig. 11,
   Section VIII), by least squares on ``cos/sin`` of the wheel's own angle, so a speed that wobbles
   does not smear it.
+  Over less than one revolution the harmonics of the rotation are not resolved from each other
+  (they are one cycle per revolution apart: the Rayleigh limit), and fitted together they trade
+  amplitude with the mean and trend (at 0.05 m/s a 5 s window is half a revolution, and three
+  harmonics gave eccentricities 30-460 times the true one), so there only the first is fitted.
 - Spectrum (Fig. 16-17, Table 1): Welch PSD of the rolling torque after removing the fitted
   eccentricity line and its first harmonics; a first-order (Lorentzian) texture spectrum seen
   through the observer's known response, ``S0 |H(f)|^2 / (1 + (f/fc)^2) + floor``, is fitted to
@@ -498,11 +502,12 @@ def window_features(
     torque_per_wheel = np.asarray(rolling_torque_nm, dtype=np.float64).T
     torque_blocks, angle_blocks = _block_means(torque_per_wheel, np.asarray(wheel_angle_rad, dtype=np.float64).T, q)
     rotation_hz = abs(speed) / (2.0 * math.pi * wheel_radius_m)
+    harmonics = config.harmonics if abs(angle_end - angle_start) >= 2.0 * math.pi else min(config.harmonics, 1)
     line_gain = math.sqrt(float(observer_gain2([rotation_hz], observer_bandwidths_radps, q, sample_period_s)[0]))
     stats, psds = [], []
     freq, gain2 = np.zeros(0), np.zeros(0)
     for i in range(2):
-        eccentricity, cleaned = harmonic_fit(torque_blocks[i], angle_blocks[i], config.harmonics)
+        eccentricity, cleaned = harmonic_fit(torque_blocks[i], angle_blocks[i], harmonics)
         eccentricity /= line_gain
         freq, psd = welch_psd(cleaned, q * sample_period_s, config.segment_s)
         if len(gain2) != len(freq):  # the same bins for both wheels

@@ -29,7 +29,9 @@ SCHEMA_VERSION = 1
 
 
 class TorqueLine(Strict):
-    """Fig. 12 for one robot on one terrain: mean rolling torque = intercept + slope * speed."""
+    """Fig. 12 for one robot on one terrain: mean rolling torque = intercept + slope * speed, with
+    the speed's magnitude (m/s) and the torque opposing the motion (N m), so that windows driven
+    forward and in reverse fall on one line."""
 
     slope_nm_per_mps: float
     intercept_nm: float

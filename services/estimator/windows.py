@@ -91,11 +91,13 @@ BOUNDARY_FIELDS = 4
 def detector_params(config: WindowConfig, *, sample_period_s: float, wheel_radius_m: float) -> np.ndarray:
     """The thresholds of ``config`` in samples and SI units, as the compiled steps read them."""
     out = np.empty(N_DETECTOR_PARAMS)
-    out[DP_BLOCK_N] = max(1, round(config.block_s / sample_period_s))
+    out[DP_BLOCK_N] = block_n = max(1, round(config.block_s / sample_period_s))
     out[DP_TRIM_N] = round(config.trim_s / sample_period_s)
     out[DP_MIN_N] = max(1, round(config.min_duration_s / sample_period_s))
     out[DP_MAX_N] = -1 if config.max_duration_s is None else round(config.max_duration_s / sample_period_s)
-    out[DP_RING_N] = 1 + max(1, round(config.baseline_s / config.block_s))
+    # the baseline in blocks of the length they really have (whole samples, at least one), so that
+    # it spans ``baseline_s`` also when ``block_s`` is not a whole number of sample periods
+    out[DP_RING_N] = 1 + max(1, round(config.baseline_s / (block_n * sample_period_s)))
     out[DP_RADIUS] = wheel_radius_m
     out[DP_MIN_SPEED] = config.min_speed_mps
     out[DP_TOL_FRAC] = config.speed_tolerance_frac

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from rollmap.cli import main
-from services.estimator.calibration import classifier_window_config
+from services.estimator.calibration import classifier_window_config, terrain_signature
 from services.estimator.classify import UNKNOWN, classify_windows
 from services.estimator.library import load_library
 from services.estimator.logio import write_log
@@ -65,6 +65,24 @@ def test_calibrated_signatures_are_the_twin_terrains(library_path):
         line = sig.robots[PROFILE.name]
         assert line.intercept_nm == pytest.approx(r * cr * n, rel=0.05)
         assert abs(line.slope_nm_per_mps) * max(SPEEDS_MPS) < 0.05 * r * cr * n  # flat at low speed
+
+
+def test_runs_driven_in_reverse_give_the_same_signature():
+    """Rolling resistance opposes the motion in either direction: reverse runs at two speeds give
+    the two speeds (as magnitudes) and the flat line at R C_r N_w that forward runs give."""
+    r, n = PROFILE.body.wheel_radius_m, PROFILE.normal_load_n("left")
+    cr = float(load_terrains().cr[load_terrains().index("tar_road")])
+    windows = []
+    for v in SPEEDS_MPS:
+        log, _ = simulate(PROFILE, straight_mission(-v, DISTANCE_M), world="tar_road", seed=12)
+        windows += estimate_log(PROFILE, log, window_config=classifier_window_config()).windows
+    assert windows and all(w.speed_mps < 0 for w in windows)
+    sig = terrain_signature(windows, profile_name=PROFILE.name, rtob_bandwidth_radps=300.0)
+    assert sig.speeds_mps == pytest.approx(list(SPEEDS_MPS), rel=0.05)
+    assert sig.cr_mean == pytest.approx(cr, rel=0.05)
+    line = sig.robots[PROFILE.name]
+    assert line.intercept_nm == pytest.approx(r * cr * n, rel=0.05)
+    assert abs(line.slope_nm_per_mps) * max(SPEEDS_MPS) < 0.05 * r * cr * n
 
 
 def test_known_surfaces_are_classified_on_new_runs(library_path):

@@ -127,6 +127,24 @@ def test_white_noise_has_no_corner():
     assert math.isnan(cutoff) or cutoff > 12.0
 
 
+@pytest.mark.parametrize("seed", range(5))
+def test_eccentricity_of_a_window_shorter_than_one_revolution(seed):
+    """5 s at 0.05 m/s is half a revolution of a 0.075 m wheel: the 0.006 N m eccentricity line is
+    still read within 35 % through texture of 1 mN m; fitting three harmonics there, which half a
+    revolution cannot tell apart, gave 2-12 times the amplitude."""
+    rng = np.random.default_rng(seed)
+    n, radius = 10_000, 0.075
+    theta = np.cumsum(np.full((n, 2), 0.05 / radius * TS), axis=0)
+    torque = 0.08 + 0.006 * np.cos(theta + 0.4) + np.column_stack([first_order_noise(n, 4.0, 0.001, rng)
+                                                                   for _ in range(2)])
+    w = window_features(time_s=np.arange(n) * TS, rolling_torque_nm=torque, wheel_angle_rad=theta,
+                        start_pose=(0, 0, 0), end_pose=(0.25, 0, 0), distance_m=0.25, sample_period_s=TS,
+                        wheel_radius_m=radius, normal_load_n=(52.97, 52.97), observer_bandwidths_radps=(),
+                        config=SpectrumConfig(harmonics=3))
+    assert w.left.eccentricity_nm == pytest.approx(0.006, rel=0.35)
+    assert w.right.eccentricity_nm == pytest.approx(0.006, rel=0.35)
+
+
 def test_window_features_cr_speed_and_spectrum_units():
     rng = np.random.default_rng(5)
     n = 60_000  # 30 s at 0.3 m/s

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from services.estimator.windows import (
-    DP_BLOCK_N, DP_MIN_N, WindowConfig, detector_boundary, detector_close, detector_params, detector_state,
+    DP_BLOCK_N, DP_MIN_N, DP_RING_N, WindowConfig, detector_boundary, detector_close, detector_params, detector_state,
     whole_revolutions_end,
 )
 
@@ -89,6 +89,16 @@ def test_whole_revolutions_end():
     assert whole_revolutions_end(angle, angle, 100, 1000) == int(np.argmax(angle - angle[100] >= 4 * math.pi))
     short = np.linspace(0, 3.0, 10)
     assert whole_revolutions_end(short, short, 0, 10) == 10
+
+
+@pytest.mark.parametrize("period_s, block_n, baseline_blocks", [(0.0005, 100, 10), (0.03, 2, 8), (0.1, 1, 5)])
+def test_the_baseline_spans_baseline_s_in_blocks_of_whole_samples(period_s, block_n, baseline_blocks):
+    """A 0.05 s block is 100 samples at 2 kHz, but 2 samples (0.06 s) at 0.03 s and 1 (0.1 s) at
+    0.1 s: the 0.5 s baseline is then 8 and 5 of those blocks, not 10 (0.6 s, 1.0 s)."""
+    params = detector_params(WindowConfig(block_s=0.05, baseline_s=0.5), sample_period_s=period_s,
+                             wheel_radius_m=RADIUS)
+    assert params[DP_BLOCK_N] == block_n
+    assert params[DP_RING_N] == 1 + baseline_blocks
 
 
 def test_config_errors_name_the_field():

@@ -120,6 +120,26 @@ def test_hold_segments_ramp_between_speeds():
     assert abs(truth.speed_mps[-1]) < 1e-3
 
 
+def test_a_segment_after_a_hold_starts_from_rest_after_a_ramp_at_the_holds_rate():
+    """A straight starts from rest: after a 0.3 m/s hold the reference must come down at the hold's
+    0.5 m/s^2 (0.6 s), not step to zero, which would ask for more current than the motors have."""
+    mission = Mission(
+        segments=(
+            Segment(kind="hold", speed_mps=0.3, duration_s=2.0, accel_mps2=0.5),
+            Segment(kind="straight", distance_m=1.0, speed_mps=0.2, accel_mps2=0.5),
+        ),
+        settle_s=0.5,
+    )
+    p = mission.pieces()
+    ends = p.speed0_mps + p.accel_mps2 * np.diff(np.append(p.t_start_s, p.end_s))
+    np.testing.assert_allclose(p.speed0_mps[1:], ends[:-1], atol=1e-12)  # the reference never steps
+    assert p.end_s == pytest.approx(0.6 + 2.0 + 0.6 + (0.4 + 4.6 + 0.4))
+    _, truth = simulate(PROFILE, mission, world="tar_road")
+    decel = np.diff(truth.speed_mps) / PROFILE.timing.sample_period_s
+    assert decel.min() > -1.0  # m/s^2: the hold's ramp, not the current limit's -4.6 m/s^2
+    assert abs(truth.speed_mps[-1]) < 1e-3
+
+
 @pytest.mark.parametrize("name", ["paper_straight", "square_4m", "freewheel_sweep", "yard_tour"])
 def test_shipped_missions_load(name):
     mission = load_mission(name)

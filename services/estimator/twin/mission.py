@@ -129,7 +129,17 @@ class Mission:
         rows: list[tuple[float, float, float, float, float]] = []  # duration, v0, av, w0, aw
         speed = 0.0
         hold_accel = 0.5
+
+        def stop() -> None:
+            """Ramp down from a hold's speed to rest at that hold's rate: every other segment (and
+            the end of the mission) starts from rest, and a step in the speed reference would ask
+            the motors for a deceleration the current limit cannot give."""
+            if speed:
+                rows.append((abs(speed) / hold_accel, speed, -math.copysign(hold_accel, speed), 0.0, 0.0))
+
         for s in self.segments:
+            if s.kind != "hold":
+                stop()
             if s.kind in ("straight", "arc"):
                 sign = 1.0 if s.speed_mps > 0 else -1.0
                 if s.kind == "straight":
@@ -154,8 +164,7 @@ class Mission:
                     rows.append((abs(change) / s.accel_mps2, speed, math.copysign(s.accel_mps2, change), 0.0, 0.0))
                 rows.append((s.duration_s, s.speed_mps, 0.0, 0.0, 0.0))
                 speed, hold_accel = s.speed_mps, s.accel_mps2
-        if speed:  # a mission that ends in a hold ramps down to rest at that hold's rate
-            rows.append((abs(speed) / hold_accel, speed, -math.copysign(hold_accel, speed), 0.0, 0.0))
+        stop()
         table = np.array(rows, dtype=np.float64).reshape(-1, 5)
         starts = np.concatenate([[0.0], np.cumsum(table[:, 0])])
         return Pieces(

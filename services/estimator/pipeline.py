@@ -461,7 +461,9 @@ class DeadReckonedPath:
         if len(self.time_s) < 2:
             return self
         period = float(np.median(np.diff(self.time_s[:1000])))
-        step = max(1, math.floor(1.0 / (rate_hz * period)))
+        # the smallest step whose rate is at most ``rate_hz``; the median of float time steps is a
+        # hair off the period (0.05 s / 0.0005000000001 s floors to 99, a rate of 20.2 Hz for 20)
+        step = max(1, math.ceil(1.0 / (rate_hz * period) * (1.0 - 1e-9)))
         idx = np.arange(0, len(self.time_s), step)
         if idx[-1] != len(self.time_s) - 1:
             idx = np.append(idx, len(self.time_s) - 1)

@@ -56,6 +56,9 @@ class WindowConfig:
         for name in ("speed_tolerance_frac", "speed_tolerance_mps", "trim_s"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"WindowConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        if not self.min_duration_s >= self.block_s:
+            raise ValueError(f"WindowConfig.min_duration_s ({self.min_duration_s}) must be >= block_s "
+                             f"({self.block_s}): a window is cut from whole blocks")
         if self.max_duration_s is not None and not self.max_duration_s >= self.min_duration_s:
             raise ValueError(
                 f"WindowConfig.max_duration_s ({self.max_duration_s}) must be >= min_duration_s "
@@ -93,7 +96,7 @@ def detector_params(config: WindowConfig, *, sample_period_s: float, wheel_radiu
     out = np.empty(N_DETECTOR_PARAMS)
     out[DP_BLOCK_N] = block_n = max(1, round(config.block_s / sample_period_s))
     out[DP_TRIM_N] = round(config.trim_s / sample_period_s)
-    out[DP_MIN_N] = max(1, round(config.min_duration_s / sample_period_s))
+    out[DP_MIN_N] = max(2, block_n, round(config.min_duration_s / sample_period_s))  # a duration, a block
     out[DP_MAX_N] = -1 if config.max_duration_s is None else round(config.max_duration_s / sample_period_s)
     # the baseline in blocks of the length they really have (whole samples, at least one), so that
     # it spans ``baseline_s`` also when ``block_s`` is not a whole number of sample periods

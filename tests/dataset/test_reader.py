@@ -122,6 +122,17 @@ def test_load_dataset_counts_bad_files_and_reads_row_labels(tmp_path):
     assert np.all(np.diff(mixed.time_s) > 0)
 
 
+def test_a_row_labelled_run_without_its_label_column_is_rejected_and_named(tmp_path):
+    """A MIXED run whose label column is missing (a mapping naming the wrong column) has no truth to
+    score: it is a rejected file naming the column, not a run that silently drops out."""
+    write_csv(tmp_path / "ICE" / "pro_00.csv", HEADER, wheel_rows(40))
+    write_csv(tmp_path / "MIXED" / "pro_00.csv", HEADER + ",surface", [f"{row},ICE" for row in wheel_rows(30)])
+    dataset = load_dataset(tmp_path, load_mapping())
+    assert dataset.mixed == []
+    (rejected,) = dataset.rejected
+    assert "MIXED/pro_00.csv: line 1: missing column(s) 'terrain'" in rejected
+
+
 def test_max_runs_per_terrain_keeps_the_first_runs_and_refuses_counts_below_one(tmp_path, parse_error):
     for k in range(3):
         write_csv(tmp_path / "ICE" / f"pro_0{k}.csv", HEADER, wheel_rows(40))

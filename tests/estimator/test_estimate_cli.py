@@ -42,8 +42,8 @@ def test_json_output_has_windows_and_decimated_path(log_csv):
     assert w["cr"] == pytest.approx(0.020, rel=0.1)  # tar road
     assert set(w["left"]) >= {"mean_torque_nm", "q1_nm", "outliers_nm", "cr", "cutoff_hz", "eccentricity_nm"}
     path = doc["path"]
-    rate = (len(path["time_s"]) - 1) / (path["time_s"][-1] - path["time_s"][0])
-    assert 19.0 < rate <= 20.5
+    steps = {round(b - a, 9) for a, b in zip(path["time_s"][:-2], path["time_s"][1:-1])}
+    assert steps == {0.05}  # every 100th sample at 2 kHz: 20 Hz, not more (the last sample is kept as well)
     assert path["x_m"][-1] == pytest.approx(3.0, abs=0.03)
 
 

@@ -106,3 +106,12 @@ def test_config_errors_name_the_field():
         WindowConfig(max_duration_s=1.0)
     with pytest.raises(ValueError, match="block_s"):
         WindowConfig(block_s=0)
+    with pytest.raises(ValueError, match=r"min_duration_s \(0.001\) must be >= block_s"):
+        WindowConfig(min_duration_s=0.001, max_duration_s=0.001)
+
+
+def test_a_window_has_at_least_a_block_and_two_samples():
+    """At 10 Hz a 0.05 s block is one sample: a 0.05 s window would be one sample, with no duration."""
+    params = detector_params(WindowConfig(min_duration_s=0.05, max_duration_s=0.05), sample_period_s=0.1,
+                             wheel_radius_m=RADIUS)
+    assert params[DP_MIN_N] == 2

@@ -139,10 +139,13 @@ def read_wheel_csv(
     wheel_radius_m: float | None = None,
     terrain: str | None = None,
     run_id: str | None = None,
+    row_labelled: bool = False,
 ) -> WheelRun:
     """Read one wheel-service CSV through ``mapping``; errors name file, line and column.
 
-    ``wheel_radius_m`` is needed only when the mapping's speed unit is rad/s.
+    ``wheel_radius_m`` is needed only when the mapping's speed unit is rad/s. A ``row_labelled``
+    run (a ``mixed_dirs`` file) must have the mapping's label column: without it the run has no
+    truth to score, which would otherwise drop it from the evaluation without a word.
     """
     path = Path(path)
     cols = mapping.columns
@@ -160,7 +163,9 @@ def read_wheel_csv(
             raise DatasetFormatError(f"{path}: line 1: empty file, expected a header row")
         header = [name.strip() for name in header]
         numeric = [cols.time, cols.current_left, cols.current_right, cols.speed_left, cols.speed_right]
-        missing = [name for name in numeric if name not in header]
+        if row_labelled and not cols.label:
+            raise DatasetFormatError(f"{path}: a row-labelled run, but the mapping names no columns.label")
+        missing = [name for name in numeric + ([cols.label] if row_labelled else []) if name not in header]
         if missing:
             raise DatasetFormatError(
                 f"{path}: line 1: missing column(s) {', '.join(repr(m) for m in missing)}"
@@ -271,6 +276,7 @@ def load_dataset(
                     wheel_radius_m=wheel_radius_m,
                     terrain=None if is_mixed else terrain_dir.name,
                     run_id=f"{terrain_dir.name}/{file.stem}",
+                    row_labelled=is_mixed,
                 )
             except DatasetFormatError as exc:
                 rejected.append(str(exc))

@@ -13,7 +13,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from rollmap.argtypes import positive_float
@@ -50,17 +54,48 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _steady_windows(paths: list[Path], profile, desc: str, window_config=None) -> list:
-    """Read each log and cut its steady windows with ``profile``, with a progress bar over the logs."""
+    """Read each log and cut its steady windows with ``profile``, with a progress bar over the logs.
+
+    The log is read with the encoder-jump and current limits ``rollmap estimate`` uses, so a bad
+    sample is refused by the reader, whose message names the file, not later by the estimator.
+    """
     from tqdm import tqdm
 
     from services.estimator.logio import read_log
-    from services.estimator.pipeline import WindowConfig, current_ref_limit_a, estimate_log
+    from services.estimator.pipeline import WindowConfig, current_ref_limit_a, encoder_jump_limit, estimate_log
 
     windows = []
     for path in tqdm(paths, desc=desc, unit="log", file=sys.stderr, disable=None):
-        log = read_log(path, sample_period_s=profile.timing.sample_period_s, max_current_a=current_ref_limit_a(profile))
+        log = read_log(path, sample_period_s=profile.timing.sample_period_s,
+                       max_counts_per_sample=encoder_jump_limit(profile), max_current_a=current_ref_limit_a(profile))
         windows.extend(estimate_log(profile, log, window_config=window_config or WindowConfig()).windows)
     return windows
+
+
+def _error(command: str, message: str) -> int:
+    """Report a refused calibration the way ``rollmap estimate`` does: one line on stderr, exit 2."""
+    print(f"rollmap calibrate {command}: {message}", file=sys.stderr)
+    return 2
+
+
+def _write_problem(path: Path, exc: Exception) -> str:
+    """One line on why ``path`` was not written: the OS's reason, or why its new content was refused."""
+    if isinstance(exc, OSError):
+        return f"cannot write {path}: {exc.strerror or exc}"
+    return f"{path} not written: {exc}"
+
+
+def _warn_short_holds(windows: list, wheel_radius_m: float) -> None:
+    """Name every freewheel window shorter than one wheel revolution: the wheel's eccentricity (Fig. 11)
+    does not average out of its mean torque, which biases the fit. It is still fitted (a hold the
+    operator cannot repeat is better used than lost), but the README asks for two revolutions + 1.5 s."""
+    for w in windows:
+        revolutions = abs(w.speed_mps) * (w.t_end_s - w.t_start_s) / (2.0 * math.pi * wheel_radius_m)
+        if revolutions < 1.0:
+            print(f"rollmap calibrate friction: warning: the hold at {w.speed_mps:+.3f} m/s gives a steady window "
+                  f"of {w.t_end_s - w.t_start_s:.2f} s (t = {w.t_start_s:.2f} s), {revolutions:.2f} wheel "
+                  "revolutions: the eccentricity does not average out of it; hold each speed for at least two "
+                  "revolutions plus 1.5 s", file=sys.stderr)
 
 
 def run_friction(args: argparse.Namespace) -> int:
@@ -69,6 +104,7 @@ def run_friction(args: argparse.Namespace) -> int:
     from services.estimator.calibration import (
         fit_friction, freewheel_points, profile_text_with_friction, zero_friction_profile,
     )
+    from services.textfile import replace_text_atomically
     from services.estimator.logio import LogFormatError
     from services.estimator.pipeline import EstimatorInputError
     from services.estimator.profile import WHEELS, ProfileError, load_profile
@@ -76,24 +112,32 @@ def run_friction(args: argparse.Namespace) -> int:
     windows = []
     try:
         profile = load_profile(args.profile)
+        source = args.profile.read_text(encoding="utf-8")
         windows = _steady_windows(args.logs, zero_friction_profile(profile), "calibrate friction")
+        _warn_short_holds(windows, profile.body.wheel_radius_m)
         fits = {}
         for i, wheel in enumerate(WHEELS):
             speed, torque = freewheel_points(windows, i, gear_ratio=getattr(profile.motor, wheel).gear_ratio,
                                              wheel_radius_m=profile.body.wheel_radius_m)
             fits[wheel] = fit_friction(speed, torque)
     except (ProfileError, LogFormatError, EstimatorInputError, OSError) as exc:
-        print(f"rollmap calibrate friction: {exc}")
-        return 2
+        return _error("friction", str(exc))
     except ValueError as exc:
-        print(f"rollmap calibrate friction: {exc} ({len(windows)} steady freewheel windows found in {len(args.logs)} logs)")
-        return 2
+        return _error("friction", f"{exc} ({len(windows)} steady freewheel windows found in {len(args.logs)} logs)")
     out = args.out or args.profile
-    text = profile_text_with_friction(args.profile.read_text(), fits)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(text)
-    load_profile(tmp)  # never replace a good profile with one that does not load
-    tmp.replace(out)
+
+    def loads(tmp: Path) -> None:
+        """Never replace a good profile with one that does not load; the temporary file is gone by
+        the time the message is read, so the message does not name it."""
+        try:
+            load_profile(tmp)
+        except ProfileError as exc:
+            raise ProfileError(f"the rewritten profile does not load: {str(exc).removeprefix(f'{tmp}: ')}") from exc
+
+    try:
+        replace_text_atomically(out, profile_text_with_friction(source, fits), check=loads)
+    except (OSError, ValueError) as exc:  # ProfileError is a ValueError
+        return _error("friction", _write_problem(out, exc))
     report = {
         wheel: {
             **fit.as_profile_friction(),
@@ -118,37 +162,77 @@ def run_friction(args: argparse.Namespace) -> int:
     return 0
 
 
+def _library_to_extend(path: Path):
+    """The library at ``path`` (a new, empty one if there is none) that ``calibrate terrain`` may add to.
+
+    A library over other features than the classifier's (another rollmap version's) is refused
+    here: a terrain appended to it would give a file ``rollmap estimate`` then refuses.
+    """
+    from services.estimator.classify import RICH_FEATURES
+    from services.estimator.library import SCHEMA_VERSION, LibraryError, TerrainLibrary, load_library
+
+    if not path.exists():
+        return TerrainLibrary(schema_version=SCHEMA_VERSION, feature_names=list(RICH_FEATURES),
+                              description="terrain signatures calibrated with rollmap calibrate terrain")
+    library = load_library(path)
+    if library.feature_names != list(RICH_FEATURES):
+        raise LibraryError(f"{path}: feature_names {library.feature_names} are not the classifier's "
+                           f"{list(RICH_FEATURES)}; calibrate into a new library file")
+    return library
+
+
+@contextmanager
+def _locked_library(path: Path) -> Iterator[Path]:
+    """``library_lock(path)``, with any OSError in it (taking the lock, saving) reported as the
+    library's: a path that cannot be written is then one line naming it, like a bad library file."""
+    from services.estimator.library import LibraryError, library_lock
+
+    try:
+        with library_lock(path) as target:
+            yield target
+    except OSError as exc:
+        raise LibraryError(_write_problem(path, exc)) from exc
+
+
 def run_terrain(args: argparse.Namespace) -> int:
     from services.estimator.calibration import classifier_window_config, terrain_signature
-    from services.estimator.library import SCHEMA_VERSION, LibraryError, TerrainLibrary, load_library, save_library
-    from services.estimator.classify import RICH_FEATURES, UNKNOWN
+    from services.estimator.classify import UNKNOWN
+    from services.estimator.library import LibraryError, save_library
     from services.estimator.logio import LogFormatError
     from services.estimator.pipeline import EstimatorInputError
     from services.estimator.profile import ProfileError, load_profile
 
     if args.label == UNKNOWN or not args.label.strip():
-        print(f"rollmap calibrate terrain: --label {args.label!r} is reserved or empty; name the surface")
-        return 2
+        return _error("terrain", f"--label {args.label!r} is reserved or empty; name the surface")
     try:
         profile = load_profile(args.profile)
-        if args.library.exists():
-            library = load_library(args.library)
-        else:
-            library = TerrainLibrary(schema_version=SCHEMA_VERSION, feature_names=list(RICH_FEATURES),
-                                     description="terrain signatures calibrated with rollmap calibrate terrain")
+        with _locked_library(args.library) as target:  # where it cannot be written, fail now, not after the logs
+            _library_to_extend(args.library)
+            tempfile.TemporaryFile(dir=target.parent).close()
         windows = _steady_windows(args.logs, profile, f"calibrate {args.label}",
                                   classifier_window_config(args.window_s))
         signature = terrain_signature(windows, profile_name=profile.name,
                                       rtob_bandwidth_radps=profile.observer.rtob_bandwidth_radps)
-        library = library.with_terrain(args.label, signature)
+        with _locked_library(args.library):
+            library = _library_to_extend(args.library)  # again: another run may have saved meanwhile
+            old = library.terrains.get(args.label)
+            replaced = old is not None and profile.name in old.robots
+            library = library.with_terrain(args.label, signature, profile_name=profile.name)
+            save_library(args.library, library)
     except (ProfileError, LibraryError, LogFormatError, EstimatorInputError, OSError, ValueError) as exc:
-        print(f"rollmap calibrate terrain: {exc}")
-        return 2
-    save_library(args.library, library)
+        return _error("terrain", str(exc))
+    line = signature.robots.get(profile.name)
+    if line is None:
+        print(f"rollmap calibrate terrain: warning: every window is at one speed ({signature.speeds_mps} m/s), so "
+              f"no torque-vs-speed line was fitted for {profile.name!r}"
+              + (" and the line stored before was removed" if replaced else "")
+              + "; drive at least two speeds", file=sys.stderr)
+    elif replaced:
+        print(f"rollmap calibrate terrain: note: replaced the {args.label} torque line stored for profile "
+              f"{profile.name!r}; a different robot needs its own profile name to keep both", file=sys.stderr)
     if args.json:
         print(json.dumps({"library": str(args.library), "terrain": args.label, **signature.model_dump()}, indent=2))
         return 0
-    line = signature.robots.get(profile.name)
     print(f"{args.label}: {signature.n_windows} windows at {signature.speeds_mps} m/s")
     print(f"   C_r {signature.cr_mean:.5f} +- {signature.cr_std:.5f}")
     print(f"   3 dB cutoff {signature.cutoff_hz_mean:.3f} +- {signature.cutoff_hz_std:.3f} Hz")

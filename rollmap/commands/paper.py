@@ -3,7 +3,9 @@
 Writes ``DIR/fig08_freewheel.png`` ... ``DIR/fig17_spectrum_tar_road.png``, ``DIR/table1.md``,
 the terrain library it calibrated (``DIR/library.toml``) and ``DIR/summary.json`` with the
 measured figures (RTOB error, freewheel residual, friction fit, cutoffs, classification accuracy,
-unknown detection). The straights run in worker processes (``--jobs``).
+unknown detection). The straights run in worker processes (``--jobs``). DIR is checked before the
+runs start, and the files are written into a staging directory inside it and renamed into place,
+summary.json last, as ``rollmap sim`` does.
 """
 
 from __future__ import annotations
@@ -28,15 +30,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
-    import multiprocessing
+    import shutil
     import time
-    from concurrent.futures import ProcessPoolExecutor
 
-    from tqdm import tqdm
-
+    from rollmap.outdir import output_error, staging_dir
     from services.estimator import paper_experiments as pe
-    from services.estimator.library import save_library
     from services.estimator.profile import ProfileError, load_profile
 
     started = time.monotonic()
@@ -49,7 +47,30 @@ def run(args: argparse.Namespace) -> int:
         print(f"rollmap paper: profile {profile.name!r} has no [twin] section to simulate")
         return 2
     plan = pe.PaperPlan.quick() if args.quick else pe.PaperPlan()
-    args.out.mkdir(parents=True, exist_ok=True)
+    try:
+        staging = staging_dir(args.out)
+    except OSError as exc:
+        return output_error("paper", args.out, exc)
+    try:
+        return _run(args, profile, plan, staging, started)
+    except OSError as exc:
+        return output_error("paper", args.out, exc)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)  # what an interrupted or failed run staged
+
+
+def _run(args: argparse.Namespace, profile, plan, staging: Path, started: float) -> int:
+    """The experiments, their files written to ``staging`` and published into ``args.out`` at the end."""
+    import json
+    import multiprocessing
+    import time
+    from concurrent.futures import ProcessPoolExecutor
+
+    from tqdm import tqdm
+
+    from rollmap.outdir import publish
+    from services.estimator import paper_experiments as pe
+    from services.estimator.library import save_library
 
     look = pe.catalogue_with_lookalike()
     cal_jobs = pe.straight_jobs(plan, plan.calibration_seed)
@@ -95,13 +116,14 @@ def run(args: argparse.Namespace) -> int:
     two = results[("two", "two_surfaces", plan.two_surfaces_speed_mps)]
     library = pe.build_library(calibrated, cal, f"rollmap paper on the twin, calibration seed {plan.calibration_seed}")
     summary = pe.paper_summary(plan, freewheel, library, ev, lookalike, two)
-    figures = pe.write_figures(args.out, freewheel, library, ev, two, summary)
-    save_library(args.out / "library.toml", library)
-    (args.out / "table1.md").write_text(pe.table1_markdown(summary))
+    figures = pe.write_figures(staging, freewheel, library, ev, two, summary)
+    save_library(staging / "library.toml", library)
+    (staging / "table1.md").write_text(pe.table1_markdown(summary))
     summary["figures"] = [p.name for p in figures]
     summary["elapsed_s"] = round(time.monotonic() - started, 1)
     summary["quick"] = bool(args.quick)
-    (args.out / "summary.json").write_text(json.dumps(_json_ready(summary), indent=2) + "\n")
+    (staging / "summary.json").write_text(json.dumps(_json_ready(summary), indent=2) + "\n")
+    publish(staging, args.out, [*summary["figures"], "library.toml", "table1.md", "summary.json"])
     bar.update()
     bar.close()
     print(pe.table1_markdown(summary))

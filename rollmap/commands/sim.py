@@ -1,14 +1,20 @@
 """``rollmap sim``: run the digital twin and write the robot log plus the ground truth.
 
 Writes ``DIR/log.csv`` (or ``DIR/log.rmlog``), ``DIR/truth.npz`` and ``DIR/run.json``
-(what was run: profile, mission, world, seed, sample count).
+(what was run: profile, mission, world, seed, sample count). The three are written into a staging
+directory inside DIR and renamed into place at the end, the log last, so an interrupted or failed
+run never leaves a truncated log under its final name, nor a log beside another run's truth.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
 from pathlib import Path
+
+RUN_FILES = ("log.csv", "log.rmlog", "truth.npz", "run.json")
+"""What a run leaves in DIR: all of them go before a new run's files are renamed in."""
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -40,6 +46,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from rollmap.outdir import output_error, publish, staging_dir
     from services.estimator.logio import write_log
     from services.estimator.profile import DEFAULT_PROFILE, ProfileError, load_profile
     from services.estimator.twin import (
@@ -61,26 +68,35 @@ def run(args: argparse.Namespace) -> int:
         print(f"rollmap sim: {exc}")
         return 2
 
-    log, truth = twin.step(twin.total_samples)
-    args.out.mkdir(parents=True, exist_ok=True)
-    log_path = write_log(args.out / f"log.{args.format}", log, sample_period_s=profile.timing.sample_period_s)
-    truth_path = truth.save(args.out / "truth.npz")
-    run_info = {
-        "profile": str(args.profile or DEFAULT_PROFILE),
-        "profile_name": profile.name,
-        "mission": mission.source,
-        "segments": [s.model_dump(exclude_unset=True) for s in mission.segments],
-        "world": twin.world.source or f"uniform {twin.world.default_terrain}",
-        "terrains": sorted(set(truth.terrain_left) | set(truth.terrain_right)),
-        "start_pose": list(args.start),
-        "seed": args.seed,
-        "freewheel": args.freewheel,
-        "sample_period_s": profile.timing.sample_period_s,
-        "samples": len(log),
-        "duration_s": len(log) * profile.timing.sample_period_s,
-        "log": log_path.name,
-        "truth": truth_path.name,
-    }
-    (args.out / "run.json").write_text(json.dumps(run_info, indent=2) + "\n")
+    try:
+        staging = staging_dir(args.out)
+    except OSError as exc:
+        return output_error("sim", args.out, exc)
+    try:
+        log, truth = twin.step(twin.total_samples)
+        log_name = write_log(staging / f"log.{args.format}", log, sample_period_s=profile.timing.sample_period_s).name
+        truth_name = truth.save(staging / "truth.npz").name
+        run_info = {
+            "profile": str(args.profile or DEFAULT_PROFILE),
+            "profile_name": profile.name,
+            "mission": mission.source,
+            "segments": [s.model_dump(exclude_unset=True) for s in mission.segments],
+            "world": twin.world.source or f"uniform {twin.world.default_terrain}",
+            "terrains": sorted(set(truth.terrain_left) | set(truth.terrain_right)),
+            "start_pose": list(args.start),
+            "seed": args.seed,
+            "freewheel": args.freewheel,
+            "sample_period_s": profile.timing.sample_period_s,
+            "samples": len(log),
+            "duration_s": len(log) * profile.timing.sample_period_s,
+            "log": log_name,
+            "truth": truth_name,
+        }
+        (staging / "run.json").write_text(json.dumps(run_info, indent=2) + "\n")
+        publish(staging, args.out, [truth_name, "run.json", log_name], stale=RUN_FILES)
+    except OSError as exc:
+        return output_error("sim", args.out, exc)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)  # what an interrupted or failed run staged
     print(json.dumps({k: run_info[k] for k in ("samples", "duration_s", "terrains", "log", "truth")}))
     return 0

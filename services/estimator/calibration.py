@@ -13,6 +13,8 @@ mean rolling torque against speed with its line fit.
 
 from __future__ import annotations
 
+import re
+import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -212,19 +214,26 @@ def profile_text_with_friction(text: str, fits: dict[str, FrictionFit]) -> str:
     """Rewrite the ``[friction.<wheel>]`` sections of a profile's TOML text, keeping everything else.
 
     Only the three friction keys of each fitted wheel change; comments, the ``[twin]`` section and
-    key order survive, so the profile stays a reviewable file. A missing section is appended.
+    key order survive, so the profile stays a reviewable file. A header is found however TOML lets it
+    be spelled (``[ friction.left ]   # motor side``), and so is a quoted key, since a second header
+    or key would make the profile invalid. A missing section is appended; a wheel whose friction is
+    written another way (an inline table or dotted keys under ``[friction]``) raises ValueError
+    rather than being guessed at.
     """
     lines = text.splitlines()
     for wheel, fit in fits.items():
         values = fit.as_profile_friction()
-        header = f"[friction.{wheel}]"
+        header = re.compile(rf"""\s*\[\s*friction\s*\.\s*(?:{wheel}|"{wheel}"|'{wheel}')\s*\]\s*(?:#.*)?""")
         try:
-            start = next(i for i, ln in enumerate(lines) if ln.strip() == header)
+            start = next(i for i, ln in enumerate(lines) if header.fullmatch(ln))
         except StopIteration:
-            lines += ["", header, *(f"{k} = {v:.6g}" for k, v in values.items())]
+            if wheel in tomllib.loads(text).get("friction", {}):
+                raise ValueError(f"friction.{wheel} is not written as a [friction.{wheel}] section (an inline "
+                                 "table or dotted keys); make it one for calibrate to rewrite it") from None
+            lines += ["", f"[friction.{wheel}]", *(f"{k} = {v:.6g}" for k, v in values.items())]
             continue
         end = next((i for i in range(start + 1, len(lines)) if lines[i].lstrip().startswith("[")), len(lines))
-        body = [ln for ln in lines[start + 1 : end] if ln.split("=")[0].strip() not in values]
+        body = [ln for ln in lines[start + 1 : end] if ln.split("=")[0].strip().strip("\"'") not in values]
         while body and not body[-1].strip():
             body.pop()
         new = [*(f"{k} = {v:.6g}" for k, v in values.items()), *body]

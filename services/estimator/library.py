@@ -15,6 +15,10 @@ the field, so a hand-edited library fails loudly instead of classifying against 
 
 from __future__ import annotations
 
+import fcntl
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +26,7 @@ import tomli_w
 from pydantic import Field, model_validator
 
 from services.estimator.tomlfile import DataFileError, Strict, read_toml
+from services.textfile import make_directory, replace_text_atomically
 
 LIBRARY_DIR = Path(__file__).with_name("libraries")
 DEFAULT_LIBRARY = LIBRARY_DIR / "twin_default.toml"
@@ -85,10 +90,17 @@ class TerrainLibrary(Strict):
                 raise ValueError(f"terrains.{name}.feature_cov is not a covariance matrix: {problem}")
         return self
 
-    def with_terrain(self, name: str, signature: TerrainSignature) -> "TerrainLibrary":
-        """Add or replace one terrain; torque lines of other robots already stored are kept."""
+    def with_terrain(self, name: str, signature: TerrainSignature, *,
+                     profile_name: str | None = None) -> "TerrainLibrary":
+        """Add or replace one terrain; torque lines of other robots already stored are kept.
+
+        ``profile_name``: the robot the new signature was measured with. Its stored line is then the
+        signature's or, when the new data gave none (one speed), dropped: a line kept from an older
+        calibration would no longer describe the C_r and spectrum stored beside it.
+        """
         old = self.terrains.get(name)
-        robots = {**(old.robots if old else {}), **signature.robots}
+        kept = {k: v for k, v in (old.robots if old else {}).items() if k != profile_name}
+        robots = {**kept, **signature.robots}
         terrains = {**self.terrains, name: signature.model_copy(update={"robots": robots})}
         return TerrainLibrary.model_validate({**self.model_dump(), "terrains": dict(sorted(terrains.items()))})
 
@@ -125,12 +137,32 @@ def load_library(path: str | Path | None = None) -> TerrainLibrary:
 def save_library(path: str | Path, library: TerrainLibrary) -> None:
     """Write the library as TOML (atomically: a crash never leaves half a library behind)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    make_directory(path.parent)
     text = (
         "# rollmap terrain library (fleet-shared). C_r and the 3 dB cutoff are robot-independent;\n"
         "# [terrains.NAME.robots.PROFILE] holds one robot's raw torque-vs-speed line (Fig. 12).\n"
         + tomli_w.dumps(library.model_dump(mode="json", exclude_none=True))
     )
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
+    replace_text_atomically(path, text)
+
+
+@contextmanager
+def library_lock(path: str | Path) -> Iterator[Path]:
+    """Hold an exclusive lock for the library at ``path`` (its directory is created if missing);
+    yields the library's path with symlinks resolved.
+
+    A fleet shares one library file, so two ``calibrate terrain`` runs may end at the same time: each
+    must load, merge and save under this lock, or the later save drops the other's terrain. The lock
+    is ``flock`` on a sibling ``NAME.lock`` file, not on the library itself, because saving renames a
+    new file over the library and a lock on the old one would no longer exclude anyone. The path is
+    resolved first, so runs reaching one library through different symlinks share the lock, and the
+    lock file is opened read-only, so every robot account that can read it can lock it.
+    """
+    target = Path(os.path.realpath(path))
+    make_directory(target.parent)
+    fd = os.open(target.with_name(target.name + ".lock"), os.O_RDONLY | os.O_CREAT, 0o666)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield target
+    finally:
+        os.close(fd)  # releases the lock

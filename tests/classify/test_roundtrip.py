@@ -139,11 +139,11 @@ def test_bad_inputs_are_named_and_change_nothing(tmp_path, capsys, parse_error, 
     before = library_path.read_text()
     assert main(["calibrate", "terrain", "--label", "tar_road", "--profile", str(DEFAULT_PROFILE),
                  "--library", str(library_path), str(bad)]) == 2
-    message = capsys.readouterr().out
+    message = capsys.readouterr().err
     assert "bad.csv" in message and "line 3" in message
     assert main(["calibrate", "terrain", "--label", "unknown", "--profile", str(DEFAULT_PROFILE),
                  "--library", str(library_path), str(bad)]) == 2
-    assert "reserved" in capsys.readouterr().out
+    assert "reserved" in capsys.readouterr().err
     assert "argument --window-s: must be a finite number > 0, got '0'" in parse_error(
         ["calibrate", "terrain", "--label", "tar_road", "--profile", str(DEFAULT_PROFILE),
          "--library", str(library_path), "--window-s", "0", str(bad)])

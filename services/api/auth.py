@@ -7,7 +7,8 @@
   disabled rather than open.
 - Read endpoints are open by default. Setting ``ROLLMAP_API_READ_TOKEN`` (or
   ``ROLLMAP_API_READ_TOKEN_FILE``) closes every route except the probes ``/healthz`` and
-  ``/readyz``: a request then needs the read token or the write token.
+  ``/readyz``: a request then needs the read token or the write token. That includes the
+  ``WS /v1/stream`` handshake and the OpenAPI document and docs pages (`CloseDocs`).
 
 Tokens are compared in constant time (`secrets.compare_digest`). `install_auth` is called by
 `create_app` before the routers are included, so the read rule covers every route; with reads open
@@ -20,12 +21,14 @@ import secrets
 from pathlib import Path
 
 from fastapi import Depends, FastAPI, Request
+from starlette.requests import HTTPConnection
+from starlette.types import ASGIApp, Receive, Scope, Send
 from fastapi.responses import JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from services.api.errors import ApiError, error_response
+from services.api.errors import ERROR_MEANINGS, ApiError, error_response
 from services.security import CredentialsError, read_token
 
 OPEN_PATHS = frozenset({"/healthz", "/readyz"})
@@ -95,9 +98,14 @@ def _presented(credentials: HTTPAuthorizationCredentials | None) -> str | None:
     return None if credentials is None else credentials.credentials
 
 
-async def require_read(request: Request, credentials: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> None:
-    if request.url.path not in OPEN_PATHS:
-        request.app.state.auth.check_read(_presented(credentials))
+async def require_read(connection: HTTPConnection,
+                       credentials: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> None:
+    """The app-wide read check. It takes an HTTPConnection, not a Request: it also runs for
+    ``WS /v1/stream``, where FastAPI has no Request to give (a Request parameter made every
+    WebSocket handshake a 500). A refused handshake is answered, before the accept, with the same
+    401/403 JSON as a refused request (Starlette sends a Response as a WebSocket denial response)."""
+    if connection.url.path not in OPEN_PATHS:
+        connection.app.state.auth.check_read(_presented(credentials))
 
 
 async def require_write(request: Request, credentials: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> None:
@@ -110,9 +118,56 @@ def install_auth(app: FastAPI, settings: AuthSettings | None = None) -> None:
 
     @app.exception_handler(AuthError)
     async def _auth_error(_: Request, exc: AuthError) -> JSONResponse:
-        response = error_response(exc.status_code, exc.error, exc.field)
-        response.headers["WWW-Authenticate"] = 'Bearer realm="rollmap"'
-        return response
+        return auth_error_response(exc)
 
     if app.state.auth.read_token is not None:
         app.router.dependencies.append(Depends(require_read))
+        _document_closed_reads(app)
+        docs = frozenset(filter(None, (app.openapi_url, app.docs_url, app.redoc_url,
+                                       app.swagger_ui_oauth2_redirect_url)))
+        app.add_middleware(CloseDocs, auth=app.state.auth, paths=docs)
+
+
+def _document_closed_reads(app: FastAPI) -> None:
+    """Add the 401 and 403 of closed reads to the OpenAPI document of every operation but the
+    probes' (a dependency adds no responses, and route ``responses=`` cannot depend on settings)."""
+    generate = app.openapi
+    refusals = {str(code): {"description": ERROR_MEANINGS[code],
+                            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorBody"}}}}
+                for code in (401, 403)}
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            for path, operations in generate()["paths"].items():
+                if path not in OPEN_PATHS:
+                    for operation in operations.values():
+                        operation["responses"].update(refusals)
+        return app.openapi_schema
+
+    app.openapi = openapi
+
+
+def auth_error_response(exc: AuthError) -> JSONResponse:
+    response = error_response(exc.status_code, exc.error, exc.field)
+    response.headers["WWW-Authenticate"] = 'Bearer realm="rollmap"'
+    return response
+
+
+class CloseDocs:
+    """The read check for the documentation (``/openapi.json``, ``/docs``, ...): FastAPI serves those
+    as plain Starlette routes, which the app-wide dependency of `require_read` does not reach. A pure
+    ASGI middleware, installed only when reads are closed, that looks at nothing but those paths."""
+
+    def __init__(self, app: ASGIApp, auth: Authenticator, paths: frozenset[str]) -> None:
+        self.app = app
+        self.auth = auth
+        self.paths = paths
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http" and scope["path"] in self.paths:
+            try:
+                self.auth.check_read(_presented(await _bearer(HTTPConnection(scope))))
+            except AuthError as exc:
+                await auth_error_response(exc)(scope, receive, send)
+                return
+        await self.app(scope, receive, send)

@@ -367,27 +367,58 @@ def nav2_occupancy_map(
 
 
 MIN_SPEED_LIMIT_MPS = 1e-3
-"""Slowest speed limit a Nav2 speed filter is given, m/s (1 mm/s, standing still for a robot): the
-fastest limit / 100 is the mask multiplier, and a limit like 5e-324 made it 0."""
+"""Slowest speed limit a Nav2 speed filter is given, m/s (1 mm/s, standing still for a robot)."""
+NAV2_MASK_MAX = 100
+"""Nav2 speed-filter mask values run 1..100 (0: no limit); the fastest limited terrain gets 100."""
 
 
-def speed_mask_multiplier(speed_limits_mps: Mapping[str, float]) -> float:
-    """Nav2 speed-filter multiplier (m/s per mask unit) so the fastest terrain maps to mask 100."""
-    if not speed_limits_mps:
-        raise ValueError("speed_limits_mps is empty")
+class SpeedLimitError(ValueError):
+    """A speed limit the Nav2 mask cannot encode without loosening it; ``terrain`` names the entry."""
+
+    def __init__(self, message: str, terrain: str):
+        super().__init__(message)
+        self.terrain = terrain
+
+
+def _largest_mask_within(limit_mps: float, multiplier: float) -> int:
+    """The largest mask m <= NAV2_MASK_MAX with m * multiplier <= limit_mps in floating point (as
+    Nav2 computes it): a limit is rounded down, never up."""
+    mask = min(NAV2_MASK_MAX, math.floor(limit_mps / multiplier))
+    while mask < NAV2_MASK_MAX and (mask + 1) * multiplier <= limit_mps:
+        mask += 1
+    while mask > 0 and mask * multiplier > limit_mps:
+        mask -= 1
+    return mask
+
+
+def speed_mask_encoding(terrain_names: Sequence[str], speed_limits_mps: Mapping[str, float]
+                        ) -> tuple[float, dict[str, int]]:
+    """The Nav2 speed-filter multiplier (m/s per mask unit) and the mask value of every terrain.
+
+    The multiplier puts the fastest limit among ``terrain_names`` at mask 100; table entries for
+    terrains the map does not have do not count (a fast one would only coarsen every real limit).
+    Each limited terrain gets the largest mask whose ``mask * multiplier`` is at most its limit, so
+    the limit Nav2 applies is never above the one asked for. A limit below the multiplier would need
+    mask 0, which Nav2 reads as no limit at all: `SpeedLimitError`, rather than raising it to the
+    multiplier. Terrains not in the table get 0 (no limit).
+    """
     bad = {k: v for k, v in speed_limits_mps.items() if not (math.isfinite(v) and v >= MIN_SPEED_LIMIT_MPS)}
     if bad:
         raise ValueError(f"speed limits must be finite and at least {MIN_SPEED_LIMIT_MPS:g} m/s: {bad}")
-    return max(speed_limits_mps.values()) / 100.0
-
-
-def speed_mask_values(terrain_names: Sequence[str], speed_limits_mps: Mapping[str, float]) -> dict[str, int]:
-    """Mask value 1..100 per terrain of the table, 0 (no limit) for terrains not in it."""
-    multiplier = speed_mask_multiplier(speed_limits_mps)
-    return {
-        name: int(np.clip(round(speed_limits_mps[name] / multiplier), 1, 100)) if name in speed_limits_mps else 0
-        for name in terrain_names
-    }
+    limited = {name: speed_limits_mps[name] for name in terrain_names if name in speed_limits_mps}
+    fastest = max(limited.values(), default=1.0)  # nothing limited: any positive multiplier will do
+    multiplier = fastest / NAV2_MASK_MAX
+    while NAV2_MASK_MAX * multiplier > fastest:  # fastest / 100 rounded up: step down to one ulp below
+        multiplier = math.nextafter(multiplier, 0.0)
+    values = dict.fromkeys(terrain_names, 0)
+    for name, limit in limited.items():
+        values[name] = _largest_mask_within(limit, multiplier)
+        if values[name] == 0:
+            raise SpeedLimitError(
+                f"speed limit {limit:g} m/s for '{name}' is below {multiplier:.6g} m/s, the smallest the Nav2 "
+                f"mask can hold while the fastest limit is {fastest:g} m/s (mask 1..{NAV2_MASK_MAX} x fastest / "
+                f"{NAV2_MASK_MAX}; 0 would mean no limit)", name)
+    return multiplier, values
 
 
 def nav2_speed_mask(
@@ -397,12 +428,12 @@ def nav2_speed_mask(
 
     Nav2's speed filter (type 2, absolute) computes ``limit_mps = mask * multiplier + base`` for
     mask values 1..100 and applies no limit where the mask is 0 or unknown. Here ``base = 0`` and
-    ``multiplier = max(speed) / 100``, so terrain t gets ``mask = round(speed_t / multiplier)``;
-    unmapped cells and terrains missing from the table get 0 (no limit). The mask is a ``scale``
+    ``multiplier`` about the fastest of the map's limits / 100, and terrain t gets the largest mask with
+    ``mask * multiplier <= speed_t`` (`speed_mask_encoding`); unmapped cells and terrains missing
+    from the table get 0 (no limit). The mask is a ``scale``
     mode map (free_thresh 0, occupied_thresh 1): pixel ``p = round(255 * (1 - mask / 100))``.
     """
-    multiplier = speed_mask_multiplier(speed_limits_mps)
-    values = speed_mask_values(raster.terrain_names, speed_limits_mps)
+    multiplier, values = speed_mask_encoding(raster.terrain_names, speed_limits_mps)
     mask = np.array([values[name] for name in raster.terrain_names] + [0], dtype=np.int64)[np.asarray(raster.labels)]
     pixels = np.round(255.0 * (1.0 - mask / 100.0)).astype(np.uint8)
     fields = _nav2_map_fields(raster, image_name, "scale", 1.0, 0.0)
@@ -435,7 +466,7 @@ def nav2_bundle_zip(
     mask, info = nav2_speed_mask(raster, speed_limits_mps)
     labels = np.asarray(raster.labels)
     colour = _terrain_rgba(raster, labels, np.asarray(raster.confidence, dtype=float))[::-1]
-    mask_values = speed_mask_values(raster.terrain_names, speed_limits_mps)
+    _, mask_values = speed_mask_encoding(raster.terrain_names, speed_limits_mps)
     legend = {
         "frame_id": raster.frame_id,
         "terrains": [

@@ -329,9 +329,14 @@ class TerrainGrid:
         return changed
 
     def cell_range(self, x0_m: float, y0_m: float, x1_m: float, y1_m: float) -> tuple[int, int, int, int]:
-        """Inclusive index range ``(ix0, iy0, ix1, iy1)`` of the cells overlapping the box."""
+        """Inclusive index range ``(ix0, iy0, ix1, iy1)`` of the cells the box overlaps with positive area.
+
+        Cells are half-open, ``[ix r, (ix + 1) r)``, so a far edge exactly on a cell boundary does not
+        take in the next cell (``0,0,1,1`` at 0.25 m is 4 x 4 cells, not 5 x 5); a box of zero width
+        or height still gets the one cell its edge lies in."""
         r = self.resolution_m
-        return math.floor(x0_m / r), math.floor(y0_m / r), math.floor(x1_m / r), math.floor(y1_m / r)
+        ix0, iy0 = math.floor(x0_m / r), math.floor(y0_m / r)
+        return ix0, iy0, max(ix0, math.ceil(x1_m / r) - 1), max(iy0, math.ceil(y1_m / r) - 1)
 
     def iter_box(self, ix0: int, iy0: int, ix1: int, iy1: int) -> Iterator[tuple[CellIndex, CellState]]:
         """Stored cells with ``ix0 <= ix <= ix1`` and ``iy0 <= iy <= iy1``, visiting only overlapping tiles."""

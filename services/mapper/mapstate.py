@@ -299,7 +299,8 @@ class MapState:
             ix0, iy0, ix1, iy1 = self.grid.cell_range(bbox.x0_m, bbox.y0_m, bbox.x1_m, bbox.y1_m)
         width, height = ix1 - ix0 + 1, iy1 - iy0 + 1
         if width * height > MAX_GRID_CELLS:
-            raise QueryError(f"bbox covers {width}x{height} cells, more than {MAX_GRID_CELLS}", "bbox")
+            raise QueryError(f"bbox covers {width}x{height} = {width * height} cells, more than the grid "
+                             f"limit {MAX_GRID_CELLS}", "bbox")
         if layer.startswith("p:") and layer[2:] not in self.grid.labels:
             raise QueryError(f"layer {layer!r} names a label the map has not seen", "layer")
         return GridReply(layer=layer, resolution_m=r, origin_x_m=ix0 * r, origin_y_m=iy0 * r, width=width,

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import gc
 import logging
+import math
 import re
 import signal
 import sqlite3
@@ -130,16 +131,26 @@ def settle_heap() -> None:
     gc.freeze()
 
 
+MAX_BBOX_COORDINATE_M = 1e9
+"""Largest |coordinate| of a query's bbox, metres: far past any map (paths lie within 1e7 m) while
+cell indices and box areas stay exact in floating point."""
+
+
 def parse_bbox(text: str | None) -> Bbox | None:
-    """``x0,y0,x1,y1`` in metres (map frame) -> Bbox; a malformed value is a `QueryError` on ``bbox``."""
+    """``x0,y0,x1,y1`` in metres (map frame) -> Bbox; a malformed value is a `QueryError` on ``bbox``
+    that says which rule it breaks (the API passes it on as a 422)."""
     if text is None:
         return None
     try:
         parts = [float(p) for p in text.split(",")]
     except ValueError as exc:
         raise QueryError(f"bbox {text!r} is not four numbers x0,y0,x1,y1", "bbox") from exc
-    if len(parts) != 4 or not all(abs(v) < 1e9 for v in parts):
+    if len(parts) != 4:
+        raise QueryError(f"bbox {text!r} is not four numbers x0,y0,x1,y1", "bbox")
+    if not all(math.isfinite(v) for v in parts):
         raise QueryError(f"bbox {text!r} is not four finite numbers x0,y0,x1,y1", "bbox")
+    if not all(abs(v) <= MAX_BBOX_COORDINATE_M for v in parts):
+        raise QueryError(f"bbox {text!r} has coordinates beyond {MAX_BBOX_COORDINATE_M:g} m", "bbox")
     try:
         return Bbox(x0_m=parts[0], y0_m=parts[1], x1_m=parts[2], y1_m=parts[3])
     except ValueError as exc:

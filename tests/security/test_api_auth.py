@@ -6,10 +6,13 @@ wrote, reads open. A second one closes reads with a read token and has no write 
 
 from __future__ import annotations
 
+import asyncio
+import json
 import time
 
 import httpx
 import pytest
+import websockets
 
 from schemas import keys
 from schemas.robot import Pose
@@ -103,6 +106,36 @@ def test_reads_closed_by_configuration(closed_api):
     assert_refused(httpx.get(f"{url}/v1/map", headers=bearer("wrong")), 403, "neither")
     assert httpx.get(f"{url}/v1/map", headers=bearer(READ_TOKEN)).json()["frame_id"] == "map"
     assert httpx.get(f"{url}/healthz").status_code == 200
+
+
+def test_closed_reads_close_the_docs_too(closed_api):
+    """The README: the read token closes every route but the probes, the OpenAPI document included."""
+    for path in ("/openapi.json", "/docs", "/redoc"):
+        assert_refused(httpx.get(f"{closed_api}{path}"), 401, "reads are closed")
+        assert_refused(httpx.get(f"{closed_api}{path}", headers=bearer("wrong")), 403, "neither")
+        assert httpx.get(f"{closed_api}{path}", headers=bearer(READ_TOKEN)).status_code == 200, path
+    assert httpx.head(f"{closed_api}/readyz").status_code == 200
+
+
+def test_closed_reads_close_the_stream_and_the_token_opens_it(closed_api):
+    """A real WebSocket handshake to WS /v1/stream: refused with the API's 401/403 JSON before the
+    accept without the token or with a wrong one; opened (hello first) with the read token."""
+    url = closed_api.replace("http://", "ws://") + "/v1/stream"
+
+    async def handshake(headers: dict[str, str]):
+        try:
+            async with websockets.connect(url, additional_headers=headers, open_timeout=10) as ws:
+                return json.loads(await asyncio.wait_for(ws.recv(), 10))
+        except websockets.InvalidStatus as exc:
+            return exc.response
+
+    for headers, status, phrase in (({}, 401, "reads are closed"), (bearer("wrong"), 403, "neither")):
+        refused = asyncio.run(handshake(headers))
+        assert refused.status_code == status, refused
+        body = json.loads(refused.body)
+        assert phrase in body["error"] and body["field"] == "authorization"
+    hello = asyncio.run(handshake(bearer(READ_TOKEN)))
+    assert hello["type"] == "hello", hello
 
 
 def test_writes_disabled_without_a_configured_token(closed_api, tmp_path):

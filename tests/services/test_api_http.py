@@ -219,3 +219,62 @@ def test_exports_of_a_map_wider_than_one_grid_query(mapper_service, api_server, 
         assert tile.status_code == 200 and alpha.max() > 0, label
     nav2 = httpx.get(api_server + "/v1/map/export/nav2.zip", timeout=60.0)
     assert nav2.status_code == 200, nav2.text
+
+
+def test_bbox_edges_limits_and_the_mappers_refusals(mapper_service, api_server, zsession):
+    """Cells are half-open, so a bbox of exactly one 0.25 m cell gets that cell and not the one that
+    touches its far corner; the mapper's refusals (coordinates past its bound, a grid past its cell
+    limit, a ``p:`` layer of no label) are 422s that name the parameter and say which limit."""
+    assert wait_until(lambda: httpx.get(api_server + "/readyz").status_code == 200), "mapper never ready"
+    # cell (-71, -74) is x in [-17.75, -17.5), y in [-18.5, -18.25); (-70, -73) touches its far corner
+    for seq, point in enumerate([(-17.6, -18.4), (-17.4, -18.2)]):
+        obs = synthetic_observation("r1", RUN, seq, [point], label="tar_road", cr=0.02)
+        zsession.put(keys.robot_key("r1", "observation"), obs.to_json_bytes())
+    assert wait_until(lambda: httpx.get(api_server + "/v1/map").json()["cell_count"] == 2), "cells never mapped"
+    one_cell = {"bbox": "-17.75,-18.5,-17.5,-18.25"}
+    cells = httpx.get(api_server + "/v1/map/cells", params=one_cell).json()["cells"]
+    assert [(c["ix"], c["iy"]) for c in cells] == [(-71, -74)]
+    grid = httpx.get(api_server + "/v1/map/grid", params={**one_cell, "layer": "count"}).json()
+    assert (grid["width"], grid["height"], grid["origin_x_m"], grid["origin_y_m"]) == (1, 1, -17.75, -18.5)
+    assert grid["values"] == [1.0]
+    both = httpx.get(api_server + "/v1/map/cells", params={"bbox": "-17.75,-18.5,-17.4999,-18.2499"}).json()
+    assert len(both["cells"]) == 2
+    square = httpx.get(api_server + "/v1/map/grid", params={"bbox": "0,0,4,4", "layer": "count"}).json()
+    assert (square["width"], square["height"]) == (16, 16)
+    cases = {
+        "/v1/map/cells?bbox=1e9,1e9,1.00000001e9,1.00000001e9": ("bbox", "beyond 1e+09 m"),
+        "/v1/map/grid?bbox=0,0,256,256.25": ("bbox", "1024x1025 = 1049600 cells, more than the grid limit 1048576"),
+        "/v1/map/grid?bbox=0,0,1,1&layer=p:lava": ("layer", "lava"),
+    }
+    for path, (field, words) in cases.items():
+        resp = httpx.get(api_server + path)
+        assert resp.status_code == 422 and resp.json()["field"] == field and words in resp.json()["error"], resp.text
+
+
+def test_every_error_has_the_documented_shape_and_the_openapi_says_so(api_server):
+    """Starlette's own 404 and 405 carry {"error", "field"} too (405 keeps Allow); the probes answer
+    HEAD; the OpenAPI document declares ErrorBody, not FastAPI's HTTPValidationError, for every error."""
+    missing = httpx.get(api_server + "/v1/nothing-here")
+    assert missing.status_code == 404 and missing.json() == {"error": "Not Found: GET /v1/nothing-here", "field": None}
+    wrong = httpx.post(api_server + "/v1/map")
+    assert wrong.status_code == 405 and wrong.json()["field"] is None and "POST /v1/map" in wrong.json()["error"]
+    assert "GET" in wrong.headers["allow"]
+    assert httpx.head(api_server + "/healthz").status_code == 200
+    assert httpx.head(api_server + "/readyz").status_code == 503  # no mapper in this test
+    spec = httpx.get(api_server + "/openapi.json").json()
+    assert "HTTPValidationError" not in spec["components"]["schemas"]
+    assert set(spec["components"]["schemas"]["ErrorBody"]["properties"]) == {"error", "field"}
+    cells = spec["paths"]["/v1/map/cells"]["get"]["responses"]
+    assert set(cells) == {"200", "422", "502", "503"}
+    assert cells["422"]["content"]["application/json"]["schema"]["$ref"].endswith("/ErrorBody")
+    assert set(spec["paths"]["/v1/runs/{run_id}/stats"]["get"]["responses"]) == {"200", "404", "422", "502", "503"}
+
+
+def test_gzip_only_for_clients_that_accept_it(mapper_service, api_server):
+    """Accept-Encoding is parsed with its q-values: gzip;q=0 refuses gzip (a substring test sent it)."""
+    assert wait_until(lambda: httpx.get(api_server + "/readyz").status_code == 200), "mapper never ready"
+    url = api_server + "/v1/map/grid?bbox=0,0,20,20&layer=count"  # 6400 nulls: large enough to gzip
+    for accept, gzipped in (("gzip", True), ("gzip;q=0, identity", False), ("identity", False), ("br, *", True)):
+        resp = httpx.get(url, headers={"Accept-Encoding": accept})
+        assert resp.status_code == 200 and (resp.headers.get("content-encoding") == "gzip") is gzipped, accept
+        assert len(resp.json()["values"]) == 6400

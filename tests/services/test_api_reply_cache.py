@@ -1,13 +1,18 @@
-"""The API's reply cache: single flight, invalidation by map generation, stale-while-revalidate."""
+"""The API's reply cache: single flight, invalidation by map generation, stale-while-revalidate, a byte
+bound, and gzip only for clients that accept it."""
 
 from __future__ import annotations
 
 import asyncio
 import gzip
+import os
 import threading
 import time
 
-from services.api.reply_cache import GZIP_MIN_BYTES, ReplyCache
+import pytest
+
+from services.api import reply_cache
+from services.api.reply_cache import GZIP_MIN_BYTES, ReplyCache, accepts_gzip
 
 
 class Mapper:
@@ -93,3 +98,49 @@ def test_large_replies_get_a_gzip_copy_once():
     assert len(body) > GZIP_MIN_BYTES
     reply = asyncio.run(ReplyCache(lambda: 0).get("cells", lambda: body))
     assert gzip.decompress(reply.gzipped) == body and len(reply.gzipped) < len(body) / 10
+
+
+def test_the_cache_is_bounded_by_bytes_and_keeps_no_oversized_reply():
+    """Distinct large replies (incompressible, so the gzip copy adds nearly as much again) never hold
+    more than max_bytes; the most recently used stay; a reply above the fraction is served uncached."""
+    cap = 4_000_000
+    cache = ReplyCache(lambda: 0, max_bytes=cap)
+    limit = int(cap * reply_cache.MAX_CACHED_REPLY_FRACTION)
+    body = {k: b'{"schema_version":1,"x":"' + os.urandom(limit // 3).hex().encode()[: limit // 3] + b'"}'
+            for k in range(40)}
+
+    async def main():
+        for k, raw in body.items():
+            assert (await cache.get(f"cells{k}", lambda raw=raw: raw)).raw == raw
+            assert cache.size_bytes <= cap
+        huge = b'{"schema_version":1,"x":"' + os.urandom(limit).hex().encode() + b'"}'
+        assert (await cache.get("huge", lambda: huge)).raw == huge
+
+    asyncio.run(main())
+    kept = cache._entries
+    assert "huge" not in kept and "cells39" in kept and "cells0" not in kept
+    assert cache.size_bytes == sum(e.size_bytes + len(k) for k, e in kept.items()) > cap / 2
+
+
+def test_outdated_replies_past_max_stale_are_dropped(monkeypatch):
+    monkeypatch.setattr(reply_cache, "PRUNE_PERIOD_S", 0.0)
+    mapper = Mapper()
+    cache = ReplyCache(lambda: mapper.generation, max_stale_s=0.05, min_refresh_s=0.0)
+
+    async def main():
+        await cache.get("a", mapper.fetch)
+        mapper.generation = 1
+        await asyncio.sleep(0.1)
+        await cache.get("b", mapper.fetch)  # storing b drops a: outdated and too old to serve
+
+    asyncio.run(main())
+    assert list(cache._entries) == ["b"] and cache.size_bytes == cache._entries["b"].size_bytes + 1
+
+
+@pytest.mark.parametrize("header, gzip_ok", [
+    ("gzip", True), ("gzip, deflate, br", True), ("deflate, gzip;q=0.5", True), ("*", True),
+    ("gzip;q=0, identity", False), ("GZIP; Q=0", False), ("identity", False), ("", False),
+    ("*;q=0", False), ("gzip;q=0, *", False), ("br, *;q=0.1", True), ("gzip;q=oops", False),
+])
+def test_accept_encoding_q_values(header, gzip_ok):
+    assert accepts_gzip(header) is gzip_ok

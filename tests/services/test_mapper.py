@@ -78,7 +78,8 @@ def test_mapper_fuses_answers_queries_and_counts_rejects(zenoh_router, mapper_se
         assert metrics["rollmap_mapper_batch_observations_sum"] == 10
         assert metrics["rollmap_mapper_batch_observations_count"] == metrics["rollmap_mapper_batch_seconds_count"] >= 1
 
-        ok, cells = query_json(session, f"{keys.Q_CELLS}?bbox=0,0,1,0.2")
+        # the path ends at x = 1.0, in the cell [1.0, 1.25): a box up to x1 = 1.0 would stop at its edge
+        ok, cells = query_json(session, f"{keys.Q_CELLS}?bbox=0,0,1.1,0.2")
         assert ok and cells["total"] == len(rasterise_polyline([(0.0, 0.1), (1.0, 0.1)], 0.25)) == 5
         cell = cells["cells"][0]
         # 4 tar-road windows at weight 1 and one gravel window at weight 1/(1+1) = 0.5

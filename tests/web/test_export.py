@@ -116,12 +116,33 @@ def test_nav2_speed_mask_decodes_to_the_speed_table():
                 assert value == 0  # Nav2: mask 0 = no speed limit
             else:
                 limit = value * params["multiplier"] + params["base"]
-                assert limit == pytest.approx(speeds[NAMES[label]], abs=params["multiplier"] / 2 + 1e-9)  # quantisation
+                asked = speeds[NAMES[label]]
+                assert asked - 1.000001 * params["multiplier"] < limit <= asked  # rounded down, never looser
 
 
 def test_nav2_speed_mask_rejects_non_positive_speeds():
     with pytest.raises(ValueError, match="grass"):
         export.nav2_speed_mask(_asymmetric_raster(), {"grass": 0.0})
+
+
+def test_nav2_speed_limits_round_down_and_unencodable_ones_are_refused():
+    """Every limit Nav2 decodes is at most the one asked for, over many tables (0.335 -> 0.33, and
+    fastest / 100 rounded up in floating point must not lift the fastest terrain above its limit);
+    a limit below fastest / 100 is refused naming the terrain and that smallest limit instead of
+    being raised to it; table entries for terrains the map does not have do not set the multiplier."""
+    rng = np.random.default_rng(5)
+    tables = [{"polished_cement": 1.0, "tar_road": 0.335}, {"polished_cement": 0.007, "grass": 0.007}]
+    tables += [dict(zip(NAMES, rng.uniform(0.1, 3.0, 4).round(rng.integers(1, 5)))) for _ in range(300)]
+    for table in tables:
+        multiplier, values = export.speed_mask_encoding(NAMES, table)
+        for name, asked in table.items():
+            applied = values[name] * multiplier  # one mask step below the limit at most (plus rounding)
+            assert 1 <= values[name] <= 100 and asked - 1.000001 * multiplier < applied <= asked, (table, name)
+    with pytest.raises(export.SpeedLimitError, match=r"'tar_road'.* 0\.01 m/s") as refused:
+        export.speed_mask_encoding(NAMES, {"polished_cement": 1.0, "tar_road": 0.004})
+    assert refused.value.terrain == "tar_road"
+    multiplier, values = export.speed_mask_encoding(NAMES, {"tar_road": 0.4, "lava": 100.0})
+    assert multiplier == pytest.approx(0.004) and values["tar_road"] == 100 and values["grass"] == 0
 
 
 def test_nav2_bundle_zip_holds_consistent_map_and_mask():

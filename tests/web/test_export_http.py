@@ -157,6 +157,24 @@ def test_nav2_zip_has_map_resolution_origin_and_speed_mask(web_stack, cells):
     assert bad.status_code == 422 and bad.json()["field"] == "lethal"
 
 
+def test_nav2_speed_limits_are_never_loosened(web_stack, cells):
+    """Over real HTTP: a limit is rounded down (0.335 m/s -> mask 33 x 0.01), one the mask cannot hold
+    is a 422 naming the terrain and the smallest limit, and a speeds entry for a terrain the map
+    does not have is a 422 naming it (it used to be dropped, and still to set the multiplier)."""
+    resp = httpx.get(web_stack.url + "/v1/map/export/nav2.zip", params={"speeds": "tar_road:0.335,grass:1.0"})
+    assert resp.status_code == 200, resp.text
+    with zipfile.ZipFile(io.BytesIO(resp.content)) as zf:
+        info = yaml.safe_load(zf.read("speed_filter_info.yaml"))["costmap_filter_info_server"]["ros__parameters"]
+        legend = {t["name"]: t for t in yaml.safe_load(zf.read("terrains.yaml"))["terrains"]}
+    assert legend["tar_road"]["speed_mask_value"] == 33 and legend["grass"]["speed_mask_value"] == 100
+    assert 33 * info["multiplier"] <= 0.335 and 100 * info["multiplier"] <= 1.0
+    for speeds, words in (("grass:1.0,tar_road:0.004", ("'tar_road'", "0.01 m/s")),
+                          ("tar_road:0.4,foo:100", ("foo", "not in the map"))):
+        bad = httpx.get(web_stack.url + "/v1/map/export/nav2.zip", params={"speeds": speeds})
+        assert bad.status_code == 422 and bad.json()["field"] == "speeds", bad.text
+        assert all(w in bad.json()["error"] for w in words), bad.json()
+
+
 def test_stats_csv_matches_run_stats_and_plots_render(web_stack, cells):
     stats = httpx.get(f"{web_stack.url}/v1/runs/{RUN}/stats").json()
     resp = httpx.get(f"{web_stack.url}/v1/runs/{RUN}/stats.csv")
@@ -186,7 +204,9 @@ def test_stream_pushes_map_updates_and_map_frame_poses(web_stack, cells):
     ws_url = web_stack.url.replace("http://", "ws://") + "/v1/stream"
     with connect(ws_url, open_timeout=10) as ws:
         hello = json.loads(ws.recv(timeout=10))
-        assert hello["type"] == "hello"
+        # The module's first viewer: the hub has seen no update yet, and says the mapper's seq anyway.
+        mapper_seq = httpx.get(web_stack.url + "/v1/stats").json()["update_seq"]
+        assert hello["type"] == "hello" and hello["update_seq"] == mapper_seq
         # A new window of sand at map x 20.05..20.95, y 2.1, and a pose 1 m along odom x.
         seq = 10_000
         obs = synthetic_observation(ROBOT, RUN, seq, [(19.05, 0.1), (19.95, 0.1)], label="sand", cr=0.12,

@@ -19,6 +19,7 @@ import math
 import threading
 import time
 from collections import OrderedDict
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,7 +30,7 @@ from fastapi.responses import JSONResponse, Response
 from schemas import keys
 from schemas.map import Bbox, GridReply, MapMeta, RunStats
 from services.api.deps import Link, get_link
-from services.api.errors import ApiError
+from services.api.errors import MAPPER_ERRORS, ApiError, error_responses
 from services.api.mapper_client import MapperContractError, MapperFailed, MapperRejected, MapperUnavailable
 from services.api.params import bbox_param, check_robot_id, check_run_id
 from services.mapper import export
@@ -42,6 +43,7 @@ HOT_TILES = 256
 TILE_CACHE_ENTRIES = 4096
 PLOT_KINDS = ("box", "torque_speed")
 PLOT_FORMATS = {"png": "image/png", "svg": "image/svg+xml"}
+PLOT_CONTENT = {200: {"content": {media: {} for media in PLOT_FORMATS.values()}}}
 
 
 _EMPTY_RASTER = export.TerrainRaster(0.0, 0.0, 1.0, (), np.zeros((0, 0), np.int64), np.zeros((0, 0)), np.zeros((0, 0)))
@@ -237,7 +239,7 @@ def _tile_response(request: Request, update_seq: int, layer: str, png: bytes) ->
     f"tile_size_m = {export.TILE_BASE_M:g} / 2^z; tile (x, y) covers x_m in [x ts, (x+1) ts) and "
     "y_m in (-(y+1) ts, -y ts]. Unmapped pixels are transparent.",
     response_class=Response,
-    responses={200: {"content": {"image/png": {}}}},
+    responses={200: {"content": {"image/png": {}}}, **error_responses(409, 422, *MAPPER_ERRORS)},
 )
 async def get_tile(
     request: Request,
@@ -261,7 +263,8 @@ async def get_tile(
     return _tile_response(request, hit[0], layer, hit[1])
 
 
-@router.get("/v1/map/legend", summary="Colour of every terrain label, as used by the tiles, exports and page")
+@router.get("/v1/map/legend", summary="Colour of every terrain label, as used by the tiles, exports and page",
+            responses=error_responses(*MAPPER_ERRORS))
 def get_legend(request: Request, link: Link = Depends(get_link)) -> dict:
     meta, _ = link.mapper.query(keys.Q_META, MapMeta)
     return {
@@ -270,6 +273,7 @@ def get_legend(request: Request, link: Link = Depends(get_link)) -> dict:
         "tile_base_m": export.TILE_BASE_M,
         "cr_range": list(export.CR_RANGE),
         "terrains": {name: "#%02x%02x%02x" % export.terrain_colour(name) for name in meta.labels},
+        "max_bbox_area_m2": link.settings.max_bbox_area_m2,  # the page fetches cells in boxes this large
     }
 
 
@@ -277,6 +281,7 @@ def get_legend(request: Request, link: Link = Depends(get_link)) -> dict:
     "/v1/map/export.geojson",
     summary="Terrain regions as GeoJSON polygons in the local metric map frame (metres, not WGS-84)",
     response_class=JSONResponse,
+    responses=error_responses(409, *MAPPER_ERRORS),
 )
 def export_geojson(request: Request, link: Link = Depends(get_link)) -> JSONResponse:
     snap = _cache(request).current(link)
@@ -306,12 +311,21 @@ def parse_speed_table(text: str | None) -> dict[str, float]:
     return table
 
 
+def _require_map_terrains(names: Iterable[str], raster: export.TerrainRaster, field: str) -> None:
+    """A 422 naming ``field`` when it names terrains the map does not have: a speed limit or a
+    lethal marking for a misspelt terrain would otherwise be dropped without a word."""
+    missing = sorted(set(names) - set(raster.terrain_names))
+    if missing:
+        raise ApiError(422, f"{field} names terrains not in the map: {', '.join(missing)} "
+                       f"(the map has {', '.join(raster.terrain_names)})", field)
+
+
 @router.get(
     "/v1/map/export/nav2.zip",
     summary="Nav2 map bundle: map.png/yaml (trinary), speed-filter mask png/yaml and filter info",
     description="limit_mps = mask * multiplier + base (Nav2 speed filter, type 2); see speed_filter_info.yaml.",
     response_class=Response,
-    responses={200: {"content": {"application/zip": {}}}},
+    responses={200: {"content": {"application/zip": {}}}, **error_responses(409, 422, *MAPPER_ERRORS)},
 )
 def export_nav2(
     request: Request,
@@ -324,10 +338,13 @@ def export_nav2(
     if snap.raster is None:
         raise ApiError(409, "the map has no cells yet", None)
     lethal_terrains = [t for t in (lethal or "").split(",") if t]
-    missing = sorted(set(lethal_terrains) - set(snap.raster.terrain_names))
-    if missing:
-        raise ApiError(422, f"lethal terrains not in the map: {', '.join(missing)}", "lethal")
-    body = export.nav2_bundle_zip(snap.raster, table, lethal_terrains=lethal_terrains)
+    _require_map_terrains(lethal_terrains, snap.raster, "lethal")
+    if speeds is not None:  # the default table names the whole catalogue, whatever the map holds
+        _require_map_terrains(table, snap.raster, "speeds")
+    try:
+        body = export.nav2_bundle_zip(snap.raster, table, lethal_terrains=lethal_terrains)
+    except export.SpeedLimitError as exc:
+        raise ApiError(422, f"speeds: {exc}", "speeds") from exc
     return Response(
         content=body,
         media_type="application/zip",
@@ -371,7 +388,8 @@ def stats_csv(stats: RunStats) -> str:
 
 
 @router.get("/v1/runs/{run_id}/stats.csv", summary="The run's statistics per terrain and speed bin as CSV",
-            response_class=Response, responses={200: {"content": {"text/csv": {}}}})
+            response_class=Response,
+            responses={200: {"content": {"text/csv": {}}}, **error_responses(404, 422, *MAPPER_ERRORS)})
 def export_stats_csv(run_id: str, link: Link = Depends(get_link)) -> Response:
     body = stats_csv(_run_stats(link, run_id))
     return Response(content=body, media_type="text/csv; charset=utf-8",
@@ -473,7 +491,7 @@ def _check_format(fmt: str) -> str:
 
 
 @router.get("/v1/runs/{run_id}/plots/{kind}.{fmt}", summary="The paper's plots of a run (box, torque_speed)",
-            response_class=Response, responses={200: {"content": {"image/png": {}, "image/svg+xml": {}}}})
+            response_class=Response, responses={**PLOT_CONTENT, **error_responses(404, 422, *MAPPER_ERRORS)})
 def run_plot(run_id: str, kind: str, fmt: str, link: Link = Depends(get_link)) -> Response:
     if kind not in PLOT_KINDS:
         raise ApiError(422, f"plot '{kind}' is not one of {', '.join(PLOT_KINDS)}", "kind")
@@ -493,7 +511,7 @@ def _latest_observation(link: Link, robot_id: str):
 
 
 @router.get("/v1/robots/{robot_id}/spectrum", summary="Torque spectrum of the robot's latest observation "
-            "(empty arrays until it sent one)")
+            "(empty arrays until it sent one)", responses=error_responses(404, 422))
 def robot_spectrum(robot_id: str, link: Link = Depends(get_link)) -> dict:
     obs = _latest_observation(link, robot_id)
     return {
@@ -508,7 +526,7 @@ def robot_spectrum(robot_id: str, link: Link = Depends(get_link)) -> dict:
 
 @router.get("/v1/robots/{robot_id}/plots/spectrum.{fmt}",
             summary="Torque spectrum of the robot's latest observation with its 3 dB cutoff",
-            response_class=Response, responses={200: {"content": {"image/png": {}, "image/svg+xml": {}}}})
+            response_class=Response, responses={**PLOT_CONTENT, **error_responses(404, 422)})
 def robot_spectrum_plot(robot_id: str, fmt: str, link: Link = Depends(get_link)) -> Response:
     _check_format(fmt)
     obs = _latest_observation(link, robot_id)

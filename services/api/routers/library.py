@@ -20,8 +20,8 @@ from pydantic import BaseModel, Field, ValidationError
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from services.api.auth import require_write
-from services.api.errors import ApiError
-from services.estimator.library import TerrainLibrary, load_library, save_library
+from services.api.errors import ApiError, error_responses
+from services.estimator.library import TerrainLibrary, library_lock, load_library, save_library
 
 router = APIRouter(prefix="/v1/terrain-library", tags=["terrain library"])
 
@@ -52,7 +52,8 @@ class LibraryHolder:
     def replace(self, library: TerrainLibrary) -> bool:
         with self.lock:
             if self.path is not None:
-                save_library(self.path, library)
+                with library_lock(self.path):  # the lock `rollmap calibrate terrain` merges under
+                    save_library(self.path, library)
             self.library = library
         return self.path is not None
 
@@ -79,7 +80,8 @@ def _first_non_finite(value, path: str = "") -> str | None:
     return None
 
 
-@router.get("", response_model=TerrainLibrary, summary="The terrain library in use (404 until one is uploaded)")
+@router.get("", response_model=TerrainLibrary, summary="The terrain library in use (404 until one is uploaded)",
+            responses=error_responses(404))
 def get_library(request: Request) -> TerrainLibrary:
     library = holder_of(request).library
     if library is None:
@@ -94,8 +96,7 @@ def get_library(request: Request) -> TerrainLibrary:
     dependencies=[Depends(require_write)],
     openapi_extra={"requestBody": {"required": True, "content": {
         "application/toml": {"schema": {"type": "string", "maxLength": MAX_LIBRARY_BYTES}}}}},
-    responses={401: {"description": "no bearer token"}, 403: {"description": "wrong token, or writes disabled"},
-               413: {"description": "body larger than 1 MiB"}, 422: {"description": "not a valid library"}},
+    responses=error_responses(401, 403, 413, 422),
 )
 async def put_library(request: Request) -> LibraryUploaded:
     body = await request.body()

@@ -7,7 +7,7 @@ import time
 from fastapi import APIRouter, Depends
 
 from services.api.deps import Link, get_link
-from services.api.errors import ApiError
+from services.api.errors import ApiError, error_responses
 from services.api.models import RobotsReply, RobotView, robot_view
 from services.api.params import check_robot_id
 
@@ -21,7 +21,7 @@ def list_robots(link: Link = Depends(get_link)) -> RobotsReply:
     return RobotsReply(robots=views, online=sum(v.online for v in views), total=len(views))
 
 
-@router.get("/{robot_id}", response_model=RobotView, summary="One robot")
+@router.get("/{robot_id}", response_model=RobotView, summary="One robot", responses=error_responses(404, 422))
 def get_robot(robot_id: str, link: Link = Depends(get_link)) -> RobotView:
     check_robot_id(robot_id)
     now = time.monotonic()

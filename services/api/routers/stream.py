@@ -8,7 +8,10 @@ flood a browser. A viewer too slow to keep up loses its queued messages and gets
 ``{"type": "resync"}`` instead, telling it to re-read the map over HTTP.
 
 Messages (JSON text frames):
-- ``{"type": "hello", "update_seq": n|null, "pose_period_s": p}`` on connect;
+- ``{"type": "hello", "update_seq": n|null, "pose_period_s": p}`` on connect: the mapper's latest
+  ``update_seq`` (the last map update the hub saw or, before it has seen one, the mapper's
+  ``MapMeta``; null only while the mapper does not answer), so a viewer can tell whether the
+  snapshot it loaded over HTTP is older;
 - ``{"type": "map_update", "update": <MapUpdate JSON as published by the mapper>}``;
 - ``{"type": "poses", "poses": [{"robot_id", "run_id", "x_m", "y_m", "yaw_rad", "speed_mps",
   "distance_since_fix_m"}]}`` (map frame; robots whose map->odom is unknown are left out);
@@ -22,13 +25,16 @@ import json
 import logging
 import threading
 
+import anyio.to_thread
 import zenoh
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
 from schemas import keys
 from schemas.base import WireError, decode_json
-from schemas.map import MapUpdate
+from schemas.map import MapMeta, MapUpdate
 from schemas.robot import Pose
+from services.api.mapper_client import (MapperClient, MapperContractError, MapperFailed, MapperRejected,
+                                        MapperUnavailable)
 from services.api.models import map_pose
 
 log = logging.getLogger(__name__)
@@ -62,9 +68,25 @@ class StreamHub:
             log.warning("rejected map update: %s", exc)
             self.rejected += 1
             return
-        self.update_seq = update.update_seq
+        with self._lock:
+            self.update_seq = update.update_seq
         text = '{"type":"map_update","update":' + raw.decode() + "}"
         self._loop.call_soon_threadsafe(self._broadcast, text)
+
+    async def current_update_seq(self, mapper: MapperClient) -> int | None:
+        """The ``update_seq`` for a hello. Until the hub has seen a map update it asks the mapper
+        (after subscribing, so no later update is missed): a hello of null made the first viewer keep
+        whatever older snapshot it had loaded."""
+        if self.update_seq is None:
+            try:
+                meta, _ = await anyio.to_thread.run_sync(mapper.query, keys.Q_META, MapMeta)
+            except (MapperUnavailable, MapperRejected, MapperFailed, MapperContractError) as exc:
+                log.warning("stream hello without update_seq: %s", exc)
+                return None
+            with self._lock:
+                if self.update_seq is None:  # an update that arrived meanwhile is newer
+                    self.update_seq = meta.update_seq
+        return self.update_seq
 
     def _on_pose(self, sample: zenoh.Sample) -> None:
         try:
@@ -135,7 +157,8 @@ async def stream(websocket: WebSocket) -> None:
     receiver = asyncio.ensure_future(websocket.receive())
     getter: asyncio.Future | None = None
     try:
-        await websocket.send_text(json.dumps({"type": "hello", "update_seq": hub.update_seq,
+        update_seq = await hub.current_update_seq(websocket.app.state.link.mapper)
+        await websocket.send_text(json.dumps({"type": "hello", "update_seq": update_seq,
                                               "pose_period_s": POSE_PERIOD_S}))
         while True:
             getter = asyncio.ensure_future(queue.get())

@@ -381,8 +381,19 @@ function addTrailPoint(id, x, y) {
   if (trail.length > TRAIL_POINTS) trail.splice(0, trail.length - TRAIL_POINTS);
 }
 
+// A cell replaces the page's copy only if it is not older: an HTTP snapshot (possibly a cached,
+// stale one) that arrives after streamed updates must not put outdated cells back. Cells only
+// change when the mapper applies observations, which moves last_update_unix_s and count forward.
+function isNotOlder(cell, held) {
+  return !held || cell.last_update_unix_s > held.last_update_unix_s ||
+    (cell.last_update_unix_s === held.last_update_unix_s && cell.count >= held.count);
+}
+
 function mergeCells(cells) {
-  for (const c of cells) state.cells.set(`${c.ix},${c.iy}`, c);
+  for (const c of cells) {
+    const key = `${c.ix},${c.iy}`;
+    if (isNotOlder(c, state.cells.get(key))) state.cells.set(key, c);
+  }
   if (state.selected) {
     const fresh = state.cells.get(`${state.selected.ix},${state.selected.iy}`);
     if (fresh && fresh !== state.selected) showDetails(fresh);
@@ -391,22 +402,42 @@ function mergeCells(cells) {
   updateCounts();
 }
 
+// The cells of box [x0, x1) x [y0, y1), merged as they arrive. A reply the mapper truncated (more
+// cells than one reply holds) is asked again in four quarters split on cell boundaries.
+async function loadCells(x0, y0, x1, y1, res) {
+  const reply = await getJSON(`/v1/map/cells?bbox=${[x0, y0, x1, y1].join(",")}`);
+  mergeCells(reply.cells);
+  const nx = Math.round((x1 - x0) / res), ny = Math.round((y1 - y0) / res);
+  if (!reply.truncated || nx * ny <= 1) return;
+  const xm = x0 + Math.max(1, Math.floor(nx / 2)) * res, ym = y0 + Math.max(1, Math.floor(ny / 2)) * res;
+  for (const [a, b, c, d] of [[x0, y0, xm, ym], [xm, y0, x1, ym], [x0, ym, xm, y1], [xm, ym, x1, y1]]) {
+    if (c > a && d > b) await loadCells(a, b, c, d, res);
+  }
+}
+
+// The whole map in square chunks of at most max_bbox_area_m2 (the API refuses larger boxes), edges
+// on cell boundaries: a sparse map costs one request per km^2, and a dense chunk is split by loadCells.
+async function loadAllCells(meta, maxAreaM2) {
+  const res = meta.resolution_m, b = meta.bbox;
+  const edge = Math.max(1, Math.floor(0.999 * Math.sqrt(maxAreaM2) / res)) * res;  // 0.999: float headroom
+  for (let y = b.y0_m; y < b.y1_m; y += edge) {
+    for (let x = b.x0_m; x < b.x1_m; x += edge) {
+      await loadCells(x, y, Math.min(x + edge, b.x1_m), Math.min(y + edge, b.y1_m), res);
+    }
+  }
+}
+
 async function loadMap() {
   const [meta, legend] = await Promise.all([getJSON("/v1/map"), getJSON("/v1/map/legend")]);
+  if (state.meta && state.meta.resolution_m !== meta.resolution_m) state.cells.clear();  // another grid
   state.meta = meta;
   state.legend = legend.terrains;
   state.crRange = legend.cr_range;
   $("frame-id").textContent = meta.frame_id;
-  if (meta.bbox) {
-    const b = meta.bbox;
-    const bbox = [b.x0_m - 1, b.y0_m - 1, b.x1_m + 1, b.y1_m + 1].join(",");
-    const reply = await getJSON(`/v1/map/cells?bbox=${bbox}`);
-    state.cells.clear();
-    mergeCells(reply.cells);
-  } else {
-    updateCounts();
-  }
-  state.updateSeq = meta.update_seq;
+  if (meta.bbox) await loadAllCells(meta, legend.max_bbox_area_m2);
+  updateCounts();
+  // Streamed updates may have moved past this snapshot while it loaded.
+  if (state.updateSeq === null || meta.update_seq > state.updateSeq) state.updateSeq = meta.update_seq;
   if (!state.fitted) { fitView(); state.fitted = true; }
   document.body.dataset.ready = "1";
 }
@@ -528,5 +559,5 @@ async function start() {
 }
 
 // Hooks for tests and the console: the transform, the cell lookup and the state.
-window.rollmap = { state, worldToScreen, screenToWorld, cellAt, fitView };
+window.rollmap = { state, worldToScreen, screenToWorld, cellAt, fitView, loadMap };
 start();

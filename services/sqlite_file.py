@@ -8,10 +8,19 @@ file as one kind of rollmap database. A file without the mark is adopted only if
 holds nothing but this kind's own tables with their own columns (a file written before the mark
 existed); anything else raises `ForeignDatabaseError`, naming the file and what it holds, and the
 file is left exactly as it was.
+
+A map or an outbox has one writer: two mappers on one map each write their own in-memory state over
+the other's (the stored count of applied observations stopped matching the stored progress, and a
+second fleet's observations were marked applied while their cells were overwritten), and two robots
+on one outbox acknowledge each other's entries. `lock_exclusive` makes the second opener fail at
+once with `DatabaseInUseError` instead: an ``flock`` on the database file, which SQLite's own
+(``fcntl``) locks do not see, held until the owner closes it or its process ends, even by SIGKILL.
 """
 
 from __future__ import annotations
 
+import fcntl
+import os
 import sqlite3
 from collections.abc import Mapping
 from pathlib import Path
@@ -25,6 +34,28 @@ KNOWN_KINDS = {MAP_APPLICATION_ID: "rollmap map", OUTBOX_APPLICATION_ID: "rollma
 
 class ForeignDatabaseError(sqlite3.DatabaseError):
     """The file is a SQLite database of something else; the message names the file and its contents."""
+
+
+class DatabaseInUseError(sqlite3.OperationalError):
+    """Another process (or another owner in this one) holds the file; the message names it."""
+
+
+def lock_exclusive(path: str | Path) -> int:
+    """An open descriptor of ``path`` (created empty if missing: an empty file is a new SQLite
+    database) holding an exclusive ``flock`` on it; the caller closes it to release the file.
+    Raises `DatabaseInUseError` when another owner holds it, and ``sqlite3.OperationalError``
+    naming the file when it cannot be opened at all (a directory, no permission)."""
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as exc:
+        raise sqlite3.OperationalError(f"{path}: cannot open: {exc.strerror}") from exc
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise DatabaseInUseError(f"{path}: in use by another rollmap process (one file, one mapper or robot); "
+                                 "refusing to open it") from None
+    return fd
 
 
 def _layout(db: sqlite3.Connection) -> dict[str, frozenset[str]]:

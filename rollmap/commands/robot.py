@@ -42,7 +42,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "while it runs. --start-pose is the map->odom transform (where the robot starts in the map).",
     )
     p.add_argument("--id", required=True, dest="robot_id", help="robot id, e.g. r1 ([a-z0-9][a-z0-9_-]{0,31})")
-    p.add_argument("--run-id", default=None, help="run id (default ID-UTCtimestamp)")
+    p.add_argument("--run-id", default=None,
+                   help="run id (default ID-UTC timestamp to the millisecond); a sim or live run refuses one its "
+                        "outbox already holds, a replay of the same log may repeat one (nothing is counted twice)")
     p.add_argument("--source", choices=["sim", "replay", "live"], default="sim",
                    help="sim: the digital twin drives a mission; replay: a recorded log; live: log rows "
                    "as the robot sends them (--live-input)")
@@ -175,7 +177,8 @@ def prepare(args: argparse.Namespace, stop):
     from services.estimator.service import MAPPING_WINDOW_S, RobotConfig, RobotRun
 
     profile = load_profile(args.profile)
-    run_id = args.run_id or f"{args.robot_id}-{dt.datetime.now(dt.timezone.utc):%Y%m%dT%H%M%SZ}"
+    now = dt.datetime.now(dt.timezone.utc)
+    run_id = args.run_id or f"{args.robot_id}-{now:%Y%m%dT%H%M%S}.{now.microsecond // 1000:03d}Z"
     chunks, start, mission = build_source(args, profile, stop)
     config = RobotConfig(robot_id=args.robot_id, run_id=run_id, start_pose=start, mission=mission,
                          pose_rate_hz=args.pose_rate)
@@ -185,6 +188,19 @@ def prepare(args: argparse.Namespace, stop):
         classifier = TerrainClassifier(library, method=args.classifier, smooth=args.smooth)
     windows = classifier_window_config(args.window_s or MAPPING_WINDOW_S)
     return RobotRun(profile, config, classifier, window_config=windows), _limited(chunks, args.duration), start, mission
+
+
+def _reused_run(outbox, run_id: str) -> str | None:
+    """Why a new sim or live run cannot take ``run_id``, or None. Its seqs start at 0 again, so with a
+    run id the outbox already holds every observation up to the acknowledged seq would be dropped as
+    a duplicate (by the outbox, then by the mapper) without an error. A replay may repeat its run id:
+    the same log gives the same observations, and that is what makes a replay idempotent."""
+    acked, pending = outbox.acked_seq(run_id), outbox.pending_runs().get(run_id)
+    if acked < 0 and pending is None:
+        return None
+    held = f"acknowledged up to seq {acked}" if acked >= 0 else f"{pending[0]} unacknowledged"
+    return (f"run id {run_id!r} already has observations in outbox {outbox.path} ({held}): a new run would "
+            "start again at seq 0 and be dropped as duplicates; give it a new --run-id")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -215,6 +231,11 @@ def run(args: argparse.Namespace) -> int:
         outbox = Outbox(outbox_path)
     except (OSError, sqlite3.Error) as exc:
         print(f"rollmap robot: outbox {outbox_path}: {exc}")
+        return 2
+    reused = _reused_run(outbox, robot_run.config.run_id) if args.source != "replay" else None
+    if reused:
+        outbox.close()
+        print(f"rollmap robot: {reused}")
         return 2
 
     def on_signal(*_) -> None:  # the first stops the run, a second one stops waiting for acks

@@ -22,6 +22,7 @@ Its figures (``rollmap_robot_observations_{published,resent,acked}_total``, ``..
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import threading
 import time
@@ -35,7 +36,7 @@ from schemas.base import WireError, decode_json
 from schemas.map import ObservationAck
 from services.mapper.client import observation_publisher
 from services.metrics import REGISTRY
-from services.sqlite_file import OUTBOX_APPLICATION_ID, open_owned, schema_layout
+from services.sqlite_file import OUTBOX_APPLICATION_ID, lock_exclusive, open_owned, schema_layout
 
 log = logging.getLogger("rollmap.outbox")
 
@@ -73,7 +74,8 @@ CREATE TABLE IF NOT EXISTS acked (run_id TEXT PRIMARY KEY, seq INTEGER NOT NULL)
 class Outbox:
     """Observations not yet acknowledged, in one SQLite file (synchronous=FULL: a power cut keeps them).
     A file that is not an outbox (another program's database, a map) raises ``ForeignDatabaseError``
-    and is left unchanged (`services.sqlite_file`)."""
+    and is left unchanged, and one another robot process holds raises ``DatabaseInUseError``
+    (`services.sqlite_file`)."""
 
     def __init__(self, path: str | Path, max_entries: int = MAX_ENTRIES) -> None:
         self.path = Path(path)
@@ -81,7 +83,12 @@ class Outbox:
         self.max_entries = max_entries
         self.dropped = 0
         self._lock = threading.Lock()
-        self._db = open_owned(self.path, OUTBOX_APPLICATION_ID, schema_layout(SCHEMA))
+        self._owner = lock_exclusive(self.path)  # one robot process per outbox
+        try:
+            self._db = open_owned(self.path, OUTBOX_APPLICATION_ID, schema_layout(SCHEMA))
+        except BaseException:
+            os.close(self._owner)
+            raise
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.executescript(SCHEMA)
@@ -89,6 +96,7 @@ class Outbox:
     def close(self) -> None:
         with self._lock:
             self._db.close()
+            os.close(self._owner)
 
     def __len__(self) -> int:
         with self._lock:

@@ -15,6 +15,7 @@ list (the order its ``label`` layer indexes) is ``meta`` row ``labels``, JSON.
 from __future__ import annotations
 
 import json
+import os
 import sqlite3
 from pathlib import Path
 
@@ -24,7 +25,7 @@ from schemas.map import DriftSettings
 from services.mapper.grid import CellState, TerrainGrid
 from services.mapper.mapstate import BatchResult, MapState, Progress
 from services.mapper.runstats import GroupAccumulator, RunAccumulator
-from services.sqlite_file import MAP_APPLICATION_ID, open_owned, schema_layout
+from services.sqlite_file import MAP_APPLICATION_ID, lock_exclusive, open_owned, schema_layout
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -56,13 +57,19 @@ class StoreError(RuntimeError):
 class MapStore:
     """The database of one map. Not thread-safe: the mapper's single worker owns it. Opening a file
     that is not a map (another program's, a robot's outbox) raises ``ForeignDatabaseError`` and
-    leaves it unchanged (`services.sqlite_file`)."""
+    leaves it unchanged, and opening one another mapper holds raises ``DatabaseInUseError``
+    (`services.sqlite_file`)."""
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.db = open_owned(self.path, MAP_APPLICATION_ID, schema_layout(SCHEMA),
-                             added_columns={"progress": frozenset({"above"})})
+        self._owner = lock_exclusive(self.path)  # one mapper per map file
+        try:
+            self.db = open_owned(self.path, MAP_APPLICATION_ID, schema_layout(SCHEMA),
+                                 added_columns={"progress": frozenset({"above"})})
+        except BaseException:
+            os.close(self._owner)
+            raise
         self.db.execute("PRAGMA journal_mode=WAL")
         self.db.execute("PRAGMA synchronous=NORMAL")
         self.db.executescript(SCHEMA)
@@ -72,6 +79,7 @@ class MapStore:
 
     def close(self) -> None:
         self.db.close()
+        os.close(self._owner)
 
     def _meta(self) -> dict[str, str]:
         return dict(self.db.execute("SELECT key, value FROM meta"))

@@ -17,7 +17,7 @@ from schemas.map import DriftSettings
 from services.estimator.outbox import Outbox
 from services.mapper.store import MapStore
 from services.mapper.synthetic import synthetic_observation
-from services.sqlite_file import ForeignDatabaseError
+from services.sqlite_file import DatabaseInUseError, ForeignDatabaseError
 
 DRIFT = DriftSettings(reference_distance_m=200.0, max_distance_m=1000.0)
 
@@ -131,3 +131,45 @@ def test_the_mapper_refuses_a_foreign_file_or_impossible_settings_in_one_line(ze
     existing = _map_with_one_observation(tmp_path / "map.sqlite")
     done = _mapper(zenoh_router, existing, "--resolution", "0.5")
     assert done.returncode == 2 and "Traceback" not in done.stderr and "resolution 0.25 m, not 0.5 m" in done.stderr
+
+
+@pytest.mark.parametrize("make, opener", [(_map_with_one_observation, MapStore), (_outbox_with_one_entry, Outbox)],
+                         ids=["map", "outbox"])
+def test_a_file_has_one_owner_at_a_time(tmp_path: Path, make, opener):
+    """A second opener of a held map or outbox is refused, naming the file, and changes nothing; the
+    file opens again once its owner has closed it."""
+    path = make(tmp_path / "held.sqlite")
+    owner = opener(path)
+    before = _digest(path)
+    with pytest.raises(DatabaseInUseError, match=f"{path}: in use by another rollmap process"):
+        opener(path)
+    assert _digest(path) == before
+    owner.close()
+    opener(path).close()
+
+
+def test_a_second_mapper_on_a_held_map_exits_in_one_line_and_the_first_keeps_it(zenoh_router, tmp_path: Path):
+    """Two mappers on one file would each write their own state over the other's."""
+    held = MapStore(_map_with_one_observation(tmp_path / "map.sqlite"))
+    try:
+        done = _mapper(zenoh_router, tmp_path / "map.sqlite")
+        assert done.returncode == 2 and "Traceback" not in done.stderr
+        assert "in use by another rollmap process" in done.stderr
+        assert held.load(0.25, DRIFT).observations_applied == 1
+    finally:
+        held.close()
+
+
+def test_a_new_sim_run_refuses_a_run_id_its_outbox_holds(tmp_path: Path, capsys):
+    """Its seqs would start at 0 again, below what the mapper acknowledged: every observation would
+    be dropped as a duplicate, with exit status 0."""
+    from rollmap.cli import main
+
+    outbox = Outbox(tmp_path / "r1.sqlite")
+    outbox.ack("field-day", 22)
+    outbox.close()
+    argv = ["robot", "--id", "r1", "--run-id", "field-day", "--source", "sim", "--duration", "5",
+            "--outbox", str(tmp_path / "r1.sqlite"), "--connect", "tcp/127.0.0.1:9"]
+    assert main(argv) == 2
+    out = capsys.readouterr().out
+    assert "run id 'field-day' already has observations" in out and "acknowledged up to seq 22" in out

@@ -5,10 +5,18 @@ would: each as its own ``python -m rollmap.cli ...`` process (never a fork of a 
 has a Zenoh session open, which hangs), readiness checked from outside (a TCP port accepting,
 an HTTP endpoint answering 200), and stopped with SIGINT first, so each part closes its Zenoh
 session and its database cleanly, escalating to SIGTERM and SIGKILL only after a timeout.
+
+Each child runs in its own session (a terminal's Ctrl-C or hang-up reaches only the supervisor,
+which then stops the parts in order), so the kernel would not end them with the supervisor: on
+Linux each ``rollmap`` child asks for SIGTERM when the supervisor dies (``PR_SET_PDEATHSIG``,
+`die_with_supervisor`), so a SIGKILLed ``rollmap up`` does not leave an orphaned fleet holding its
+ports and files.
 """
 
 from __future__ import annotations
 
+import ctypes
+import logging
 import os
 import signal
 import socket
@@ -20,6 +28,12 @@ import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
+
+log = logging.getLogger(__name__)
+PR_SET_PDEATHSIG = 1
+"""``prctl`` option (linux/prctl.h): the signal a process gets when the thread that started it exits."""
+SUPERVISOR_PID_ENV = "ROLLMAP_SUPERVISOR_PID"
+"""Set by `Child.start` to the supervisor's pid, read by `die_with_supervisor`."""
 
 
 def free_tcp_port() -> int:
@@ -56,6 +70,22 @@ def wait_until(fn, timeout_s: float = 20.0, every_s: float = 0.2):
         time.sleep(every_s)
 
 
+def die_with_supervisor() -> None:
+    """Called first by every ``rollmap`` process: one a supervisor started (`SUPERVISOR_PID_ENV` set
+    by `Child.start`) asks the kernel for SIGTERM when the supervisor dies, and ends at once when it
+    is already gone. Done in the child itself rather than in a ``preexec_fn``, which may deadlock a
+    fork from a process with threads (every Zenoh process has some). The variable is removed, so the
+    child's own children (``rollmap paper``'s workers) are not tied to the supervisor. The kernel
+    sends the signal when the *thread* that started the child ends, so children are to be started
+    from a thread that lives as long as they should (``rollmap up`` and the tests: the main one)."""
+    supervisor = os.environ.pop(SUPERVISOR_PID_ENV, None)
+    if supervisor is None or not sys.platform.startswith("linux"):
+        return
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    if os.getppid() != int(supervisor):
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 class ChildFailed(RuntimeError):
     """A child process exited or never became ready; the message carries its log tail."""
 
@@ -71,12 +101,15 @@ class Child:
     proc: subprocess.Popen | None = None
     _log: IO[bytes] | None = field(default=None, repr=False)
     _interrupted: bool = field(default=False, repr=False)
+    killed: bool = False
+    """Whether stopping it took SIGKILL (so it closed neither its session nor its files)."""
 
     def start(self) -> "Child":
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self._log = open(self.log_path, "ab")
         env = dict(os.environ)
         env.setdefault("PYTHONUNBUFFERED", "1")
+        env[SUPERVISOR_PID_ENV] = str(os.getpid())  # no orphans should the supervisor die
         if self.env:
             env.update(self.env)
         self.proc = subprocess.Popen(
@@ -145,26 +178,44 @@ class Child:
 
     def stop(self, timeout_s: float = 10.0) -> int | None:
         """SIGINT, then SIGTERM, then SIGKILL, each given ``timeout_s``; returns the exit code."""
-        if self.proc is None:
-            return None
-        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
-            if self.proc.poll() is not None:
-                break
-            if not (sig == signal.SIGINT and self._interrupted):
-                self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                continue
-        code = self.proc.wait()
+        return stop_together([self], timeout_s)[self.name]
+
+    def _reap(self) -> int | None:
+        """The exit code of a child that exits now (or never started); closes its log."""
+        code = None if self.proc is None else self.proc.wait()
         if self._log is not None:
             self._log.close()
             self._log = None
         return code
 
 
+def _wait_all(children: list[Child], timeout_s: float) -> list[Child]:
+    """Wait for every child until one deadline ``timeout_s`` from now; those still running."""
+    deadline = time.monotonic() + timeout_s
+    for child in children:
+        try:
+            child.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            pass
+    return [child for child in children if child.running]
+
+
 def stop_together(children: list[Child], timeout_s: float = 10.0) -> dict[str, int | None]:
-    """Interrupt all of ``children`` at once, then wait for (and if need be escalate on) each."""
+    """Stop all of ``children`` with shared deadlines; their exit codes by name.
+
+    SIGINT to all at once, one wait of ``timeout_s`` for all, SIGTERM to the survivors, another wait,
+    SIGKILL to whoever is still left (logged, and marked `Child.killed`). Waiting child by child
+    instead gave each its own timeout one after the other: robots stuck waiting for a frozen mapper's
+    acknowledgements took k x 10 s for the k-th robot.
+    """
     for child in children:
         child.interrupt()
-    return {child.name: child.stop(timeout_s) for child in children}
+    left = _wait_all([child for child in children if child.running], timeout_s)
+    for child in left:
+        child.proc.send_signal(signal.SIGTERM)
+    for child in _wait_all(left, timeout_s):
+        log.warning("%s did not stop within %g s of SIGINT and %g s of SIGTERM: killed (SIGKILL)",
+                    child.name, timeout_s, timeout_s)
+        child.killed = True
+        child.proc.send_signal(signal.SIGKILL)
+    return {child.name: child._reap() for child in children}

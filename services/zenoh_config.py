@@ -18,13 +18,19 @@ Security (see ``services.security``) is added on top of either: a router given a
 enforces the fleet's access-control rules built from those usernames; a client given a credentials
 file (``--zenoh-credentials`` or ``ROLLMAP_ZENOH_CREDENTIALS``, one ``user:password`` line)
 authenticates with it.
+
+`open_session` opens a client's session so that Ctrl-C and SIGTERM still work while it waits for its
+router (`zenoh.open` itself waits in native code, where Python runs no signal handler).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
+import threading
+import time
 from collections.abc import Iterable
 from typing import TYPE_CHECKING
 
@@ -35,6 +41,11 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 CONFIG_ENV = "ROLLMAP_ZENOH_CONFIG"
 USERS_ENV = "ROLLMAP_ZENOH_USERS"
 CREDENTIALS_ENV = "ROLLMAP_ZENOH_CREDENTIALS"
+WAIT_NOTICE_S = 1.0
+"""How long `open_session` waits before it logs that the router is not there yet (one on loopback
+answers within milliseconds)."""
+
+log = logging.getLogger(__name__)
 
 
 def _endpoints(value: str | Iterable[str] | None) -> list[str]:
@@ -140,3 +151,71 @@ def config_from_args(args: argparse.Namespace, role: str) -> zenoh.Config:
                              users_file=getattr(args, "zenoh_users", None))
     return client_config(getattr(args, "connect", None), config_file=args.zenoh_config,
                          credentials_file=getattr(args, "zenoh_credentials", None))
+
+
+class OpenInterrupted(Exception):
+    """The stop event was set while `open_session` still waited for the router; the message says where."""
+
+
+class _Opening:
+    """`zenoh.open` in a daemon thread: the caller's thread stays free to run signal handlers, and the
+    process can exit while the open still waits (a daemon thread does not hold it up)."""
+
+    def __init__(self, config: zenoh.Config):
+        self.done = threading.Event()
+        self.session: zenoh.Session | None = None
+        self.error: Exception | None = None
+        self._lock = threading.Lock()
+        self._abandoned = False
+        threading.Thread(target=self._open, args=(config,), name="zenoh-open", daemon=True).start()
+
+    def _open(self, config: zenoh.Config) -> None:
+        import zenoh
+
+        try:
+            session = zenoh.open(config)
+        except Exception as exc:  # re-raised in the caller's thread
+            self.error = exc
+            self.done.set()
+            return
+        with self._lock:
+            if not self._abandoned:
+                self.session = session
+                self.done.set()
+                return
+        session.close()  # the caller gave up meanwhile: an unclosed session would hang the exit
+
+    def abandon(self) -> bool:
+        """Give up on the open; False when it finished first (its result is then the caller's)."""
+        with self._lock:
+            self._abandoned = not self.done.is_set()
+            return self._abandoned
+
+
+def _router_endpoints(config: zenoh.Config) -> str:
+    """The ``connect`` endpoints of ``config``, for a log line."""
+    endpoints = json.loads(config.get_json("connect/endpoints"))
+    return ", ".join(endpoints) if isinstance(endpoints, list) and endpoints else json.dumps(endpoints)
+
+
+def open_session(config: zenoh.Config, stop: threading.Event) -> zenoh.Session:
+    """``zenoh.open(config)``, interrupted by ``stop``: raises `OpenInterrupted` when ``stop`` is set
+    before the session is open, and the open's own error (``zenoh.ZError``) when it fails.
+
+    A client waits for its router inside `zenoh.open` (``connect/timeout_ms = -1``, see `client_config`)
+    in native code, where Python runs no signal handler: SIGINT and SIGTERM went unnoticed, silently,
+    until a router appeared, and only SIGKILL ended the process. Here the open runs in a daemon
+    thread and the calling (main) thread waits for it in short slices, so its signal handlers run and
+    can set ``stop``; after `WAIT_NOTICE_S` one line says which router it waits for.
+    """
+    opening = _Opening(config)
+    notice_at, noticed = time.monotonic() + WAIT_NOTICE_S, False
+    while not opening.done.wait(0.1):
+        if stop.is_set() and opening.abandon():
+            raise OpenInterrupted(f"stopped while waiting for the router at {_router_endpoints(config)}")
+        if not noticed and time.monotonic() >= notice_at:
+            noticed = True
+            log.info("waiting for the router at %s", _router_endpoints(config))
+    if opening.error is not None:
+        raise opening.error
+    return opening.session

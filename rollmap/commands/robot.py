@@ -210,13 +210,11 @@ def run(args: argparse.Namespace) -> int:
     import threading
     from pathlib import Path
 
-    import zenoh
-
     from services.estimator.outbox import Outbox
     from services.estimator.service import serve
     from services.logging_setup import configure_from_args, log_context
     from services.process_metrics import MetricsEndpoint
-    from services.zenoh_config import config_from_args
+    from services.zenoh_config import OpenInterrupted, config_from_args, open_session
 
     configure_from_args("robot", args)
     log = logging.getLogger("rollmap.robot")
@@ -246,12 +244,14 @@ def run(args: argparse.Namespace) -> int:
     run_id = robot_run.config.run_id
     try:
         with log_context(robot_id=args.robot_id, run_id=run_id), MetricsEndpoint(args, "robot") as process, \
-                zenoh.open(config_from_args(args, "client")) as session:
+                open_session(config_from_args(args, "client"), stop) as session:
             log.info("robot %s run %s starting at map pose %s: %s (outbox %s%s)", args.robot_id, run_id,
                      start, mission, outbox_path, "" if process is None else f", metrics on port {args.metrics_port}")
             time_scale = 0.0 if args.source == "live" else args.time_scale  # a live stream paces itself
             serve(session, robot_run, chunks, outbox=outbox, time_scale=time_scale, stop=stop, abort=abort,
                   drain_timeout_s=args.drain_timeout, on_chunk=None if process is None else process.update)
+    except OpenInterrupted as exc:  # Ctrl-C before any router answered: nothing ran, the outbox keeps its entries
+        log.info("robot %s: %s", args.robot_id, exc)
     except (ValueError, OSError) as exc:  # a bad log (already reported on the status key) or metrics port
         print(f"rollmap robot: {exc}")
         return 2

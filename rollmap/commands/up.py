@@ -108,6 +108,36 @@ def _robots(children: dict) -> list:
     return [c for name, c in children.items() if name not in SERVICES]
 
 
+def claim_data_dir(data) -> str | None:
+    """The error line when ``data`` (a Path) cannot hold this fleet's map and logs, or None.
+
+    It is created (with ``logs/``) and must be writable, and its map must not be held by another
+    process: an unusable directory failed with a traceback at the first child's log, and a second
+    fleet on one data dir saw its mapper refuse the map only after its router was up. The map's lock
+    is let go at once for the mapper to take. A missing map is nobody's, and is not created here (the
+    mapper makes it; until then `up` reports that no map was written)."""
+    import errno
+    import os
+    import sqlite3
+
+    from services.sqlite_file import DatabaseInUseError, lock_exclusive
+
+    map_path = data / "map.sqlite"
+    try:
+        (data / "logs").mkdir(parents=True, exist_ok=True)
+        if not os.access(data, os.W_OK | os.X_OK):
+            return f"--data-dir {data}: {os.strerror(errno.EACCES)}"
+        if map_path.exists():
+            os.close(lock_exclusive(map_path))
+    except DatabaseInUseError:
+        return f"--data-dir {data} is in use: another process (another fleet's mapper?) holds {map_path}"
+    except OSError as exc:
+        return f"--data-dir {data}: {exc.strerror}"
+    except sqlite3.OperationalError as exc:  # the map cannot be opened: lock_exclusive names it and why
+        return f"--data-dir {data}: {exc}"
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
     import logging
     import signal
@@ -129,6 +159,10 @@ def run(args: argparse.Namespace) -> int:
         if tcp_port_in_use(port):
             print(f"rollmap up: {flag} {port}: another process already listens on 127.0.0.1:{port}", file=sys.stderr)
             return 2
+    problem = claim_data_dir(Path(args.data_dir))
+    if problem:
+        print(f"rollmap up: {problem}", file=sys.stderr)
+        return 2
     if args.secure:
         import os
 
@@ -141,8 +175,8 @@ def run(args: argparse.Namespace) -> int:
     data = Path(args.data_dir)
     logs = data / "logs"
     stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # SIGHUP: its terminal or ssh session closed
+        signal.signal(sig, lambda *_: stop.set())
 
     children: dict[str, Child] = {}
     started = time.monotonic()
@@ -191,6 +225,10 @@ def run(args: argparse.Namespace) -> int:
             if name in children:
                 exits[name] = children[name].stop(timeout_s=10.0)
         log.info("stopped: exit codes %s", exits)
+        killed = [name for name, child in children.items() if child.killed]
+        if killed:
+            log.error("stopping took SIGKILL for %s (their last writes may be lost)", ", ".join(killed))
+            status = status or 1
         map_path = data / "map.sqlite"
         if map_path.exists():
             print(f"rollmap up: stopped; the map is kept in {map_path}", flush=True)

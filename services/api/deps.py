@@ -9,6 +9,10 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
+import signal
+import sys
+import threading
 from dataclasses import dataclass
 from typing import Iterator
 
@@ -21,6 +25,7 @@ from services.api.fleet import FleetRegistry, FleetWatcher
 from services.api.mapper_client import MapperClient, selector
 from services.api.reply_cache import MapGeneration, ReplyCache
 from services.api.settings import ApiSettings
+from services.zenoh_config import OpenInterrupted, open_session
 
 log = logging.getLogger(__name__)
 
@@ -41,9 +46,51 @@ class Link:
 
 
 @contextlib.contextmanager
+def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
+    """Set ``stop`` on SIGINT/SIGTERM too, while the session opens: uvicorn's handlers (which still run,
+    so uvicorn knows it should exit) only flag its server, and the lifespan that opens the session
+    blocks uvicorn's loop until the open returns. Only the main thread can install handlers."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {}
+
+    def handler(sig, frame):
+        stop.set()
+        if callable(previous[sig]):
+            previous[sig](sig, frame)
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        previous[sig] = signal.signal(sig, handler)
+    try:
+        yield
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+
+def _open_session(config: zenoh.Config) -> zenoh.Session:
+    """The session; on SIGINT/SIGTERM while no router answers, the process ends at once with exit 0.
+
+    Nothing has started then (uvicorn binds its port only after the lifespan's startup), and any
+    exception out of the lifespan would come out of uvicorn as a page of traceback and exit 3. The
+    open is left waiting in its daemon thread, in native code: ``os._exit`` skips only Python's
+    finalization, after the log is flushed."""
+    stop = threading.Event()
+    try:
+        with _stop_on_signals(stop):
+            return open_session(config, stop)
+    except OpenInterrupted as exc:
+        log.info("api %s", exc)
+        logging.shutdown()
+        sys.stdout.flush()
+        os._exit(0)
+
+
+@contextlib.contextmanager
 def open_link(settings: ApiSettings, config: zenoh.Config) -> Iterator[Link]:
     """Open the session, start watching the fleet; undeclare and close on exit."""
-    session = zenoh.open(config)
+    session = _open_session(config)
     watcher: FleetWatcher | None = None
     generation: MapGeneration | None = None
     try:

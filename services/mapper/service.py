@@ -486,14 +486,21 @@ class MapperService:
 
 
 def run_mapper(settings: MapperSettings, config: zenoh.Config) -> int:
-    """Run until SIGINT/SIGTERM; closes the session and the database cleanly. Returns 2 at once
-    when the database cannot be the map (not SQLite, another program's or kind's file, a corrupt
-    one, another resolution) or the settings are impossible."""
+    """Run until SIGINT/SIGTERM (also while it still waits for the router: 0 then); closes the session
+    and the database cleanly. Returns 2 at once when the database cannot be the map (not SQLite,
+    another program's or kind's file, a corrupt one, another resolution) or the settings are impossible."""
+    from services.zenoh_config import OpenInterrupted, open_session
+
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     zenoh.init_log_from_env_or("error")
-    with zenoh.open(config) as session:
+    try:
+        session = open_session(config, stop)
+    except OpenInterrupted as exc:  # Ctrl-C before any router answered: the map was not even opened
+        log.info("mapper %s", exc)
+        return 0
+    with session:
         try:
             service = MapperService(session, settings)
         except (StoreError, sqlite3.Error, ValueError) as exc:  # the file or the settings, named: no traceback

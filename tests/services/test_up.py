@@ -130,6 +130,42 @@ def test_up_refuses_a_router_port_another_process_listens_on(tmp_path):
     assert not (tmp_path / "data").exists()
 
 
+@pytest.mark.parametrize("case", ["a file", "map is a directory"])
+def test_up_refuses_an_unusable_data_dir_before_starting_anything(tmp_path, case):
+    data = tmp_path / "data"
+    if case == "a file":
+        data.write_text("not a directory\n")
+        message = f"rollmap up: --data-dir {data}: Not a directory"
+    else:
+        (data / "map.sqlite").mkdir(parents=True)
+        message = f"rollmap up: --data-dir {data}: {data / 'map.sqlite'}: cannot open: Is a directory"
+    done = _up(tmp_path, "--robots", "1")
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert done.stderr.strip() == message  # one line, no traceback
+    assert "fleet up" not in done.stdout + done.stderr and not (tmp_path / "data" / "logs" / "router.log").exists()
+
+
+def test_up_refuses_a_data_dir_whose_map_another_mapper_holds(tmp_path, service_children):
+    from rollmap.supervisor import tcp_port_in_use
+
+    port = next(p for p in range(17800, 18000) if not tcp_port_in_use(p))
+    endpoint = f"tcp/127.0.0.1:{port}"
+    data = tmp_path / "data"
+    router = Child("router", rollmap_command("router", "--listen", endpoint), tmp_path / "router.log")
+    service_children.append(router.start())
+    router.wait_tcp(port)
+    mapper = Child("mapper", rollmap_command("mapper", "--connect", endpoint, "--db", str(data / "map.sqlite")),
+                   tmp_path / "mapper.log")
+    service_children.append(mapper.start())
+    mapper.wait_log("mapper ready", timeout_s=30)  # it holds the map now
+    done = _up(tmp_path, "--robots", "1")
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert done.stderr.strip() == (f"rollmap up: --data-dir {data} is in use: another process (another fleet's "
+                                   f"mapper?) holds {data / 'map.sqlite'}")
+    assert not (data / "logs" / "router.log").exists()  # nothing was started
+    assert mapper.running  # and the first fleet's mapper is untouched
+
+
 def test_up_stops_with_an_error_when_its_router_does_not_start(tmp_path):
     bad_config = tmp_path / "zenoh.json5"
     bad_config.write_text("{ listen: ")

@@ -1,0 +1,218 @@
+"""Starting and stopping the fleet's processes under real signals, with real processes only.
+
+- A robot, mapper or API that waits for a router that is not there stops at once on SIGINT or
+  SIGTERM (``zenoh.open`` waits in native code, where Python ran no signal handler), and says once
+  what it waits for; one whose router comes later starts normally.
+- ``stop_together`` gives all children one shared deadline per step (SIGINT, SIGTERM, SIGKILL),
+  so robots stuck waiting for a frozen mapper's acknowledgements stop together in about 10 s, and a
+  child that needed SIGKILL makes ``rollmap up`` exit non-zero, naming it.
+- ``rollmap up`` stops its fleet on SIGHUP (a closed terminal), and a SIGKILLed ``rollmap up``
+  leaves no child behind.
+
+Every test checks in /proc that no process of its fleet is left.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import sys
+import time
+
+import httpx
+import pytest
+
+from rollmap.supervisor import Child, rollmap_command, stop_together, tcp_port_in_use, wait_until
+
+
+def _port(lo: int = 18800, hi: int = 18999) -> int:
+    """A port of [lo, hi] that nothing listens on (the ranges these tests may use)."""
+    ports = list(range(lo, hi + 1))
+    random.shuffle(ports)
+    return next(p for p in ports if not tcp_port_in_use(p))
+
+
+def _pids_with(text: str, *more: str) -> list[int]:
+    """Pids of the processes (other than this one) whose command line contains ``text`` and every one
+    of ``more`` (the fleet's router port keeps another fleet's robots of the same id out)."""
+    pids = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit() or int(entry) == os.getpid():
+            continue
+        try:
+            with open(f"/proc/{entry}/cmdline", "rb") as f:
+                cmdline = f.read().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if text in cmdline and all(m in cmdline for m in more):
+            pids.append(int(entry))
+    return pids
+
+
+def _wait_gone(text: str, timeout_s: float) -> list[int]:
+    """Wait until no process with ``text`` in its command line is left; those still left after ``timeout_s``."""
+    wait_until(lambda: not _pids_with(text), timeout_s=timeout_s)
+    return _pids_with(text)
+
+
+def _kill_left(text: str) -> None:
+    """SIGKILL whatever a failed test left (stopped processes included)."""
+    for pid in _pids_with(text):
+        os.kill(pid, signal.SIGKILL)
+
+
+SERVICES_WAITING = {
+    "robot": lambda tmp: ["robot", "--id", "r9", "--outbox", str(tmp / "r9.sqlite")],
+    "mapper": lambda tmp: ["mapper", "--db", str(tmp / "map.sqlite")],
+    "api": lambda tmp: ["api", "--host", "127.0.0.1", "--port", str(_port())],
+}
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+@pytest.mark.parametrize("service", SERVICES_WAITING)
+def test_a_service_waiting_for_its_router_stops_at_once_on_a_signal(tmp_path, service, sig):
+    endpoint = f"tcp/127.0.0.1:{_port(17800, 17999)}"  # no router there
+    child = Child(service, rollmap_command(*SERVICES_WAITING[service](tmp_path), "--connect", endpoint),
+                  tmp_path / f"{service}.log").start()
+    try:
+        child.wait_log(f"waiting for the router at {endpoint}", timeout_s=30)
+        time.sleep(1.0)  # well inside zenoh.open's wait
+        sent = time.monotonic()
+        child.proc.send_signal(sig)
+        code = child.proc.wait(timeout=10)
+        took = time.monotonic() - sent
+    finally:
+        child.stop(timeout_s=5)
+    log = child.log_tail(100_000)
+    assert code == 0, log
+    assert took < 3.0, f"{service} took {took:.1f} s to stop:\n{log}"
+    assert log.count(": waiting for the router at") == 1, log  # one notice, however long it waits
+    assert f"stopped while waiting for the router at {endpoint}" in log, log
+    assert "Traceback" not in log, log
+    assert not _pids_with(endpoint)
+
+
+def test_a_mapper_waiting_for_its_router_starts_when_the_router_comes(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{_port(17800, 17999)}"
+    mapper = Child("mapper", rollmap_command("mapper", "--connect", endpoint, "--db", str(tmp_path / "map.sqlite")),
+                   tmp_path / "mapper.log").start()
+    router = Child("router", rollmap_command("router", "--listen", endpoint), tmp_path / "router.log")
+    try:
+        mapper.wait_log(f"waiting for the router at {endpoint}", timeout_s=30)
+        router.start()
+        mapper.wait_log("mapper ready", timeout_s=30)
+        assert mapper.stop(timeout_s=10) == 0, mapper.log_tail()
+    finally:
+        stop_together([mapper, router], timeout_s=10)
+    assert not mapper.killed and not router.killed
+    assert not _pids_with(endpoint)
+
+
+STUBBORN = ("import signal, sys, time\n"
+            "for name in sys.argv[1:]: signal.signal(getattr(signal, name), signal.SIG_IGN)\n"
+            "print('ready', flush=True)\n"
+            "time.sleep(120)\n")
+
+
+def _stubborn(tmp_path, name: str, *ignored: str) -> Child:
+    """A real process that ignores the ``ignored`` signals, ready when it has logged 'ready'."""
+    child = Child(name, [sys.executable, "-c", STUBBORN, *ignored], tmp_path / f"{name}.log").start()
+    child.wait_log("ready", timeout_s=20)
+    return child
+
+
+def test_stop_together_shares_one_deadline_per_step_and_marks_the_killed(tmp_path):
+    polite = [_stubborn(tmp_path, f"int-deaf-{k}", "SIGINT") for k in range(3)]
+    started = time.monotonic()
+    exits = stop_together(polite, timeout_s=1.5)
+    took = time.monotonic() - started
+    assert exits == {c.name: -signal.SIGTERM for c in polite}
+    assert 1.4 < took < 3.0, took  # one 1.5 s wait for all three, then SIGTERM ended them (not 3 x 1.5 s)
+    assert not any(c.killed for c in polite)
+
+    deaf = [_stubborn(tmp_path, f"deaf-{k}", "SIGINT", "SIGTERM") for k in range(3)]
+    started = time.monotonic()
+    exits = stop_together(deaf, timeout_s=1.5)
+    took = time.monotonic() - started
+    assert exits == {c.name: -signal.SIGKILL for c in deaf}
+    assert 2.9 < took < 5.0, took  # 1.5 s after SIGINT, 1.5 s after SIGTERM, for all together
+    assert all(c.killed for c in deaf)
+
+
+def _start_up(tmp_path, robots: int) -> tuple[Child, int, str]:
+    """``rollmap up --robots N`` at 4x real time until the API sees every robot online; (child, router
+    port, API URL)."""
+    router_port, api_port = _port(), _port()
+    while api_port == router_port:
+        api_port = _port()
+    up = Child("up", rollmap_command("up", "--robots", str(robots), "--time-scale", "4", "--data-dir",
+                                     str(tmp_path / "data"), "--router-port", str(router_port),
+                                     "--api-port", str(api_port)), tmp_path / "up.log").start()
+    url = f"http://127.0.0.1:{api_port}"
+    up.wait_log(f"rollmap API: {url}", timeout_s=90)
+    assert wait_until(lambda: httpx.get(f"{url}/v1/robots").json()["online"] == robots, timeout_s=30), up.log_tail()
+    return up, router_port, url
+
+
+def test_up_stops_its_fleet_on_sighup(tmp_path):
+    up, router_port, _ = _start_up(tmp_path, robots=1)
+    fleet = f"127.0.0.1:{router_port}"  # in every child's command line
+    try:
+        assert len(_pids_with(fleet)) == 4  # router, mapper, API, r1
+        up.proc.send_signal(signal.SIGHUP)
+        assert up.proc.wait(timeout=60) == 0, up.log_tail()
+    finally:
+        up.stop(timeout_s=30)
+        left = _wait_gone(fleet, timeout_s=5)
+        _kill_left(fleet)
+    assert not left, left
+    log = up.log_tail(100_000)
+    assert "'router': 0" in log and "'mapper': 0" in log and "'api': 0" in log and "'r1': 0" in log, log[-3000:]
+
+
+def test_a_sigkilled_up_leaves_no_child_behind(tmp_path):
+    up, router_port, _ = _start_up(tmp_path, robots=1)
+    fleet = f"127.0.0.1:{router_port}"
+    try:
+        assert len(_pids_with(fleet)) == 4
+        up.proc.kill()
+        assert up.proc.wait(timeout=10) == -signal.SIGKILL
+        left = _wait_gone(fleet, timeout_s=60)  # each child got SIGTERM from the kernel when up died
+    finally:
+        up.stop(timeout_s=5)
+        _kill_left(fleet)
+    assert not left, left
+    assert not tcp_port_in_use(router_port)
+
+
+def test_robots_waiting_for_a_frozen_mapper_stop_together_and_up_names_the_killed_mapper(tmp_path):
+    up, router_port, url = _start_up(tmp_path, robots=3)
+    fleet = f"127.0.0.1:{router_port}"
+    try:
+        robots = {r: _pids_with(f"--id {r} ", fleet) for r in ("r1", "r2", "r3")}
+        assert all(len(p) == 1 for p in robots.values()), robots
+        [mapper] = _pids_with("--db", fleet)
+        os.kill(mapper, signal.SIGSTOP)  # frozen: no acknowledgements, SIGINT and SIGTERM stay pending
+        time.sleep(4.0)  # every robot publishes a few observations that stay unacknowledged
+        sent = time.monotonic()
+        up.proc.send_signal(signal.SIGINT)
+        assert wait_until(lambda: not any(_pids_with(f"--id {r} ", fleet) for r in robots), timeout_s=40)
+        robots_took = time.monotonic() - sent
+        code = up.proc.wait(timeout=60)
+        up_took = time.monotonic() - sent
+    finally:
+        up.stop(timeout_s=30)
+        left = _wait_gone(fleet, timeout_s=5)
+        _kill_left(fleet)
+    log = up.log_tail(100_000)
+    # All three waited for acknowledgements until one shared 10 s deadline, then SIGTERM ended the
+    # wait (one after the other they took 10, 20 and 30 s).
+    assert 8.0 < robots_took < 20.0, f"robots took {robots_took:.1f} s:\n{log[-3000:]}"
+    assert "'r1': 0, 'r2': 0, 'r3': 0" in log, log[-3000:]
+    # The frozen mapper: 10 s after SIGINT, 10 s after SIGTERM, then SIGKILL.
+    assert code == 1, log[-3000:]
+    assert up_took < 50.0, up_took
+    assert "mapper did not stop within 10 s of SIGINT and 10 s of SIGTERM: killed (SIGKILL)" in log, log[-3000:]
+    assert "stopping took SIGKILL for mapper" in log, log[-3000:]
+    assert not left, left

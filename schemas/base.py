@@ -7,7 +7,7 @@ unknown field or an oversized array must be refused at the door and counted, not
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal, TypeVar
+from typing import Annotated, Any, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints, ValidationError
 
@@ -29,6 +29,10 @@ Label = Annotated[str, StringConstraints(pattern=r"^[a-z0-9][a-z0-9_]{0,47}$")]
 Seq = Annotated[int, Field(ge=0, le=2**63 - 1)]
 Probability = Annotated[float, Field(ge=0.0, le=1.0)]
 NonNegative = Annotated[float, Field(ge=0.0)]
+SchemaVersion = Annotated[int, Field(ge=SCHEMA_VERSION, le=SCHEMA_VERSION, json_schema_extra={"const": SCHEMA_VERSION})]
+"""An integer equal to `SCHEMA_VERSION`. Not ``Literal[1]``: pydantic compares a literal with ``==``,
+so it took ``true`` and ``1.0`` (``True == 1`` in Python), which the JSON Schema refuses; a strict
+integer refuses both, as the schema does."""
 
 
 class WireModel(BaseModel):
@@ -36,7 +40,7 @@ class WireModel(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=True)
 
-    schema_version: Literal[1] = SCHEMA_VERSION
+    schema_version: SchemaVersion = SCHEMA_VERSION
 
     def to_json_bytes(self) -> bytes:
         return self.model_dump_json().encode()

@@ -16,8 +16,23 @@ from schemas import WIRE_MODELS
 JSON_DIR = Path(__file__).with_name("json")
 
 
+def closed_pattern_keys(node):
+    """``additionalProperties: false`` beside every ``patternProperties`` of ``schema``, in place: a
+    dict with constrained keys (``probabilities``, ``evidence``) refuses any other key in pydantic,
+    while JSON Schema lets a key that matches no pattern through with any value unless told not to."""
+    if isinstance(node, dict):
+        if "patternProperties" in node:
+            node.setdefault("additionalProperties", False)
+        for value in node.values():
+            closed_pattern_keys(value)
+    elif isinstance(node, list):
+        for value in node:
+            closed_pattern_keys(value)
+    return node
+
+
 def render(model: type) -> str:
-    schema = model.model_json_schema()
+    schema = closed_pattern_keys(model.model_json_schema())
     schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
     schema["$id"] = f"rollmap/{model.__name__}.schema.json"
     return json.dumps(schema, indent=2, sort_keys=True) + "\n"

@@ -25,6 +25,9 @@ RUN_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
 
 _ROBOT_ID_RE = re.compile(ROBOT_ID_PATTERN)
 _RUN_ID_RE = re.compile(RUN_ID_PATTERN)
+# Matched with ``fullmatch``: Python's ``$`` also matches before a final newline, so ``match`` let
+# ``"r1\n"`` through, which pydantic (Rust regex: ``$`` is the end of the text) then refused, and a
+# liveliness token under ``rollmap/robots/r1\n/alive`` broke every fleet statistics reply.
 
 RobotKind = Literal["torque", "pose", "observation", "status"]
 ROBOT_KINDS: tuple[str, ...] = get_args(RobotKind)
@@ -52,11 +55,11 @@ class KeyExprError(ValueError):
 
 
 def valid_robot_id(robot_id: str) -> bool:
-    return isinstance(robot_id, str) and _ROBOT_ID_RE.match(robot_id) is not None
+    return isinstance(robot_id, str) and _ROBOT_ID_RE.fullmatch(robot_id) is not None
 
 
 def valid_run_id(run_id: str) -> bool:
-    return isinstance(run_id, str) and _RUN_ID_RE.match(run_id) is not None
+    return isinstance(run_id, str) and _RUN_ID_RE.fullmatch(run_id) is not None
 
 
 def check_robot_id(robot_id: str) -> str:
@@ -94,7 +97,7 @@ def alive_key(robot_id: str) -> str:
 def parse_robot_key(key: str) -> tuple[str, str]:
     """Split ``rollmap/robots/{robot_id}/{kind}`` into ``(robot_id, kind)``; ``kind`` may be ``alive``.
     Cached: the mapper parses the same few keys for every sample (a bad key raises and is not kept)."""
-    match = _ROBOT_KEY_RE.match(str(key))
+    match = _ROBOT_KEY_RE.fullmatch(str(key))
     if match is None:
         raise KeyExprError(f"key {key!r} is not rollmap/robots/{{robot_id}}/{{kind}}")
     robot_id, kind = match.groups()
@@ -115,7 +118,7 @@ def run_query_key(run_id: str) -> str:
 
 
 def parse_run_query_key(key: str) -> str:
-    match = _RUN_QUERY_RE.match(str(key))
+    match = _RUN_QUERY_RE.fullmatch(str(key))
     if match is None:
         raise KeyExprError(f"key {key!r} is not {PREFIX}/map/q/run/{{run_id}}")
     return check_run_id(match.group(1))

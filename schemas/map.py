@@ -155,8 +155,9 @@ class BoxFigures(WireModel):
 
 
 class WheelAggregate(WireModel):
-    """One wheel over every window of a group. ``std_torque_nm`` pools the windows:
-    ``sqrt(mean(std_i^2) + var(mean_i))``."""
+    """One wheel over every window of a group, torques opposing the motion (each window's mean signed
+    by its direction of travel, like C_r, so a group's forward and reverse windows agree).
+    ``std_torque_nm`` pools the windows: ``sqrt(mean(std_i^2) + var(mean_i))``."""
 
     mean_torque_nm: float
     std_torque_nm: NonNegative

@@ -227,7 +227,7 @@ class TerrainGrid:
     """Sparse tiles of `CellState`; cell ``(ix, iy)`` covers ``[ix*r, (ix+1)*r) x [iy*r, (iy+1)*r)``."""
 
     def __init__(self, resolution_m: float, *, tile_size_cells: int = 64, prior_count: float = 1.0) -> None:
-        resolution_quanta(resolution_m)
+        self._size_quanta = resolution_quanta(resolution_m)
         if tile_size_cells <= 0:
             raise ValueError("tile_size_cells must be positive")
         self.resolution_m = float(resolution_m)
@@ -333,10 +333,13 @@ class TerrainGrid:
 
         Cells are half-open, ``[ix r, (ix + 1) r)``, so a far edge exactly on a cell boundary does not
         take in the next cell (``0,0,1,1`` at 0.25 m is 4 x 4 cells, not 5 x 5); a box of zero width
-        or height still gets the one cell its edge lies in."""
-        r = self.resolution_m
-        ix0, iy0 = math.floor(x0_m / r), math.floor(y0_m / r)
-        return ix0, iy0, max(ix0, math.ceil(x1_m / r) - 1), max(iy0, math.ceil(y1_m / r) - 1)
+        or height still gets the one cell its edge lies in. Computed on the 1 um lattice that
+        `rasterise_paths` places points on, in integers: at a resolution that binary floating point
+        cannot hold (0.1 m), ``floor(0.7 / 0.1)`` is 6 while the point 0.7 lies in cell 7."""
+        size = self._size_quanta
+        x0, y0, x1, y1 = (round(v / POSITION_QUANTUM_M) for v in (x0_m, y0_m, x1_m, y1_m))
+        ix0, iy0 = x0 // size, y0 // size
+        return ix0, iy0, max(ix0, -(-x1 // size) - 1), max(iy0, -(-y1 // size) - 1)
 
     def iter_box(self, ix0: int, iy0: int, ix1: int, iy1: int) -> Iterator[tuple[CellIndex, CellState]]:
         """Stored cells with ``ix0 <= ix <= ix1`` and ``iy0 <= iy <= iy1``, visiting only overlapping tiles."""

@@ -13,8 +13,9 @@ from __future__ import annotations
 
 import bisect
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from types import MappingProxyType
 
 import msgspec
 import numpy as np
@@ -35,7 +36,7 @@ from schemas.map import (
     RunStats,
 )
 from schemas.robot import TerrainObservation, odom_to_map
-from services.mapper.grid import CellIndex, CellState, TerrainGrid, drift_weights, rasterise_paths
+from services.mapper.grid import UNKNOWN, CellIndex, CellState, TerrainGrid, drift_weights, rasterise_paths
 from services.mapper.runstats import SPEED_BIN_MPS, GroupAccumulator, RunAccumulator, speed_bin
 
 _SEQ_END = 2**63
@@ -137,6 +138,23 @@ class QueryError(ValueError):
         self.field = field
 
 
+_NO_EVIDENCE: Mapping[str, float] = MappingProxyType({})
+
+
+def class_evidence(obs: TerrainObservation) -> Mapping[str, float]:
+    """The class probabilities an observation adds to its cells' Dirichlet evidence: none for a window
+    labelled ``unknown`` (a surface the robot's library does not hold, or a robot without a
+    classifier), and never any mass on ``unknown`` itself, which is no terrain. Otherwise two such
+    windows turned a cell that a grass window had labelled into ``unknown``; they still add their C_r,
+    count and robot."""
+    probabilities = obs.probabilities
+    if obs.label == UNKNOWN:
+        return _NO_EVIDENCE
+    if UNKNOWN in probabilities:
+        return {label: p for label, p in probabilities.items() if label != UNKNOWN}
+    return probabilities
+
+
 def map_frame_paths(observations: Sequence[TerrainObservation]) -> tuple[np.ndarray, np.ndarray]:
     """Every observation's path moved into ``map`` by its own `map_to_odom`: the points (n, 2) one path
     after the other, and the index of the observation each point belongs to."""
@@ -166,10 +184,8 @@ class MapState:
         same sums as one by one); the map itself is updated for the whole batch at once
         (`TerrainGrid.fuse`)."""
         result = BatchResult()
-        fresh: list[TerrainObservation] = []
+        accepted: list[tuple[TerrainObservation, Progress]] = []
         progress = self.progress
-        known = self.grid.labels
-        taken: dict[str, None] = {}  # labels new to the map that this batch's accepted observations bring
         for obs in observations:
             key = (obs.robot_id, obs.run_id)
             prog = progress.get(key)
@@ -181,14 +197,27 @@ class MapState:
             prog.add(obs.seq)
             prog.last_applied_unix_s = now_unix_s
             result.progress.add(key)
-            if not obs.probabilities.keys() <= known.keys():  # the common case, every label known, in C
-                new = [label for label in obs.probabilities if label not in known and label not in taken]
+            accepted.append((obs, prog))
+        if not accepted:
+            return result
+        weights = drift_weights(np.array([obs.distance_since_fix_m for obs, _ in accepted]),
+                                self.drift.reference_distance_m, self.drift.max_distance_m)
+        known = self.grid.labels
+        taken: dict[str, None] = {}  # labels new to the map that this batch's fused observations bring
+        fresh: list[TerrainObservation] = []
+        fused: list[tuple[TerrainObservation, float, Mapping[str, float]]] = []
+        for (obs, prog), weight in zip(accepted, weights.tolist()):
+            evidence = class_evidence(obs) if weight > 0 else _NO_EVIDENCE
+            if not evidence.keys() <= known.keys():  # the common case, every label known, in C
+                new = [label for label in evidence if label not in known and label not in taken]
                 if len(known) + len(taken) + len(new) > MAX_LABELS:
                     result.label_overflow += 1
                     continue
                 taken.update(dict.fromkeys(new))
             prog.observations += 1
             fresh.append(obs)
+            if weight > 0:
+                fused.append((obs, weight, evidence))
         result.applied = [(obs.robot_id, obs.run_id, obs.seq) for obs in fresh]
         by_group: dict[GroupKey, list[TerrainObservation]] = {}
         by_run: dict[str, list[TerrainObservation]] = {}
@@ -211,17 +240,14 @@ class MapState:
             return result
         self.observations_applied += len(fresh)
         self.update_seq += 1
-        weights = drift_weights(np.array([o.distance_since_fix_m for o in fresh]),
-                                self.drift.reference_distance_m, self.drift.max_distance_m)
-        kept = np.flatnonzero(weights > 0)
-        result.discarded = len(fresh) - len(kept)
-        fused = [fresh[k] for k in kept.tolist()]
+        result.discarded = len(fresh) - len(fused)
         labels_before = len(known)
         if fused:
-            hit_obs, ix, iy = rasterise_paths(*map_frame_paths(fused), self.grid.resolution_m)
+            observations_fused = [obs for obs, _, _ in fused]
+            hit_obs, ix, iy = rasterise_paths(*map_frame_paths(observations_fused), self.grid.resolution_m)
             result.cells.update(self.grid.fuse(
-                hit_obs, ix, iy, weights[kept], np.array([o.cr for o in fused]), [o.probabilities for o in fused],
-                [o.robot_id for o in fused], now_unix_s))
+                hit_obs, ix, iy, np.array([w for _, w, _ in fused]), np.array([o.cr for o in observations_fused]),
+                [evidence for _, _, evidence in fused], [o.robot_id for o in observations_fused], now_unix_s))
         result.labels_grew = len(known) > labels_before
         return result
 

@@ -23,7 +23,9 @@ SPEED_BIN_MPS = 0.05
 
 
 def speed_bin(speed_mps: float, width_mps: float = SPEED_BIN_MPS) -> int:
-    return int(math.floor(abs(speed_mps) / width_mps))
+    """The bin ``[k w, (k + 1) w)`` of a speed's magnitude. The quotient is nudged up by 1e-9 bins:
+    0.3 / 0.05 is 5.999... in floating point, which put the paper's 0.3 and 0.6 m/s one bin low."""
+    return int(math.floor(abs(speed_mps) / width_mps + 1e-9))
 
 
 def box_figures(values: list[float]) -> BoxFigures:
@@ -50,15 +52,18 @@ class WheelAccumulator:
     sum_ecc: float = 0.0
     reservoir: list[float] = field(default_factory=list)
 
-    def add_many(self, stats: Sequence[WheelStats], dice: Sequence[int]) -> None:
-        """Add windows in order, as many one-window adds would (the same sums, bit for bit). Once the
-        reservoir is full, window ``i`` replaces slot ``dice[i] % n`` if that is below `RESERVOIR_SIZE`
-        (algorithm R with a hash for the dice, so a replay draws the same slots)."""
+    def add_many(self, stats: Sequence[WheelStats], directions: Sequence[float], dice: Sequence[int]) -> None:
+        """Add windows in order, as many one-window adds would (the same sums, bit for bit). Window
+        mean torques are taken times their ``directions`` (+1 forward, -1 in reverse), so that they
+        are the resistance opposing the motion, like C_r: a speed bin holds both directions, and a
+        forward and a reverse window of one terrain gave a mean of zero and a spread of the torque
+        itself. Once the reservoir is full, window ``i`` replaces slot ``dice[i] % n`` if that is
+        below `RESERVOIR_SIZE` (algorithm R with a hash for the dice, so a replay draws the same slots)."""
         n, s_mean, s_mean2, s_var = self.n, self.sum_mean, self.sum_mean2, self.sum_var
         s_cr, s_ecc, reservoir = self.sum_cr, self.sum_ecc, self.reservoir
-        for w, die in zip(stats, dice):
+        for w, direction, die in zip(stats, directions, dice):
             n += 1
-            mean = w.mean_torque_nm
+            mean = direction * w.mean_torque_nm
             s_mean += mean
             s_mean2 += mean**2
             s_var += w.std_torque_nm**2
@@ -112,8 +117,9 @@ class GroupAccumulator:
         self.count, self.distance_m, self.duration_s = count, distance, duration
         self.sum_cr, self.sum_cr2, self.sum_cutoff_hz, self.n_cutoff = s_cr, s_cr2, s_cutoff, n_cutoff
         dice = [zlib.crc32(f"{obs.robot_id}/{obs.seq}".encode()) for obs in observations]
-        self.left.add_many([obs.left for obs in observations], dice)
-        self.right.add_many([obs.right for obs in observations], dice)
+        directions = [1.0 if obs.speed_mps >= 0 else -1.0 for obs in observations]
+        self.left.add_many([obs.left for obs in observations], directions, dice)
+        self.right.add_many([obs.right for obs in observations], directions, dice)
 
     def to_model(self, width_mps: float = SPEED_BIN_MPS) -> RunStatsGroup:
         mean = self.sum_cr / self.count

@@ -108,24 +108,19 @@ def _cases():
 
 
 def test_same_acceptance_and_values_as_pydantic():
-    """Whatever the fast path accepts, pydantic accepts with the same values; what only pydantic
-    accepts is ``true`` for ``schema_version`` (``Literal[1]``: True == 1 in Python), which the
-    decoder then still accepts through its pydantic fallback."""
-    accepted = refused = stricter = 0
+    """The fast path accepts exactly what pydantic accepts, with the same values (``schema_version``
+    is a strict integer: as ``Literal[1]`` pydantic also took ``true``, since True == 1 in Python)."""
+    accepted = refused = 0
     for payload in _cases():
         slow = _outcome(lambda p: TerrainObservation.model_validate_json(p), payload)
         fast = _outcome(DECODER.decode_struct, payload)
+        assert (fast is None) == (slow is None), payload[:400]
         if fast is not None:
-            assert slow is not None, payload[:400]
             assert json.loads(msgspec.json.encode(fast)) == json.loads(slow.model_dump_json()), payload[:400]
             accepted += 1
-        elif slow is None:
-            refused += 1
         else:
-            assert b'"schema_version": true' in payload, payload[:400]
-            assert DECODER(payload) == slow
-            stricter += 1
-    assert accepted >= 550 and refused >= 2500 and stricter == 12  # the corpus exercises every side
+            refused += 1
+    assert accepted >= 550 and refused >= 2500  # the corpus exercises both sides
 
 
 @pytest.mark.parametrize("payload", [b"\x00garbage", b'{"schema_version": 1}', json.dumps(

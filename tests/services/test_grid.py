@@ -112,6 +112,17 @@ def test_weighted_welford_matches_numpy_and_dirichlet_counts():
     assert cell.last_update_unix_s == 149.0
 
 
+@pytest.mark.parametrize("resolution_m", [0.25, 0.1, 0.3])
+def test_a_box_starting_at_a_cell_edge_starts_in_the_cell_a_point_there_is_rasterised_into(resolution_m):
+    """At 0.1 m, floor(0.7 / 0.1) is 6 in floating point, while the point (0.7, 0.05) lies in cell 7
+    (the 1 um lattice): a box from 0.7 to 1.0 m is cells 7-9, its far edge excluded."""
+    grid = TerrainGrid(resolution_m)
+    for k in range(1, 8):
+        edge = round(k * resolution_m, 9)
+        (cell,) = rasterise_polyline([(edge, 0.05)], resolution_m)
+        assert grid.cell_range(edge, 0.0, edge + 3 * resolution_m, 0.05)[::2] == (cell[0], cell[0] + 2)
+
+
 def test_sparse_tiles_box_queries_and_dense_layers():
     grid = TerrainGrid(0.25, tile_size_cells=4)
     grid.apply([(0, 0), (1, 0)], 1.0, 0.012, {"polished_cement": 1.0}, "a", 1.0)

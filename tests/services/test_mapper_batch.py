@@ -85,3 +85,22 @@ def test_update_payload_is_a_valid_map_update_with_the_cells_models():
     for cell in update.cells:
         expected = state.cell_model(cell.ix, cell.iy, state.grid.get(cell.ix, cell.iy))
         assert cell == expected  # the same values, exactly: JSON floats round-trip
+
+
+def test_run_statistics_pool_forward_and_reverse_windows_as_resistance():
+    """Rolling resistance opposes the motion (eq. (6)): a window at +0.3 m/s and one at -0.3 m/s on the
+    same terrain, each with a wheel torque of R C_r N opposing its motion, are one group (the bin of
+    the speed's magnitude, 0.30-0.35 m/s, not the 0.25-0.30 one that 0.3 / 0.05 = 5.999... gave) with
+    that torque as its mean and no spread between them."""
+    state = _state()
+    forward = synthetic_observation("r1", "run-a", 0, [(0.0, 0.1), (0.3, 0.1)], label="grass", cr=0.07,
+                                    speed_mps=0.3, spread_frac=0.0)
+    reverse = forward.model_copy(update={"seq": 1, "speed_mps": -0.3, "left": forward.left.model_copy(update={
+        "mean_torque_nm": -forward.left.mean_torque_nm, "median_nm": -forward.left.median_nm,
+        "q1_nm": -forward.left.q3_nm, "q3_nm": -forward.left.q1_nm,
+        "whisker_low_nm": -forward.left.whisker_high_nm, "whisker_high_nm": -forward.left.whisker_low_nm})})
+    state.apply_batch([forward, reverse], 1.0)
+    (group,) = state.run_stats("run-a").groups
+    assert (group.speed_low_mps, group.count) == (pytest.approx(0.30), 2)
+    assert group.left.mean_torque_nm == pytest.approx(0.07 * 0.075 * 52.97)  # R C_r N, N m
+    assert group.left.std_torque_nm == pytest.approx(0.0, abs=1e-12)

@@ -78,6 +78,37 @@ def test_labels_past_the_map_limit_are_refused_acknowledged_and_the_map_stays_an
     assert state.apply_batch([_many_labels(3, ["t0_0", "t1_5"])], 11.0).applied == [("r1", "run-a", 3)]
 
 
+def test_an_observation_beyond_the_drift_limit_takes_no_label_slot():
+    """It is placed in no cell, so its new label never reaches the map: in one batch with a valid
+    observation that brings the 64th label, the valid one is fused, as it is when applied alone."""
+    state = _state()
+    state.apply_batch([_many_labels(0, [f"t{k}" for k in range(MAX_LABELS - 1)])], 10.0)
+    drifted = synthetic_observation("r2", "run-b", 0, [(5.0, 0.1)], label="lava", cr=0.3, distance_since_fix_m=2000.0)
+    valid = synthetic_observation("r2", "run-b", 1, [(6.0, 0.1)], label="gravel", cr=0.045)
+    result = state.apply_batch([drifted, valid], 11.0)
+    assert (result.label_overflow, result.discarded, len(result.applied)) == (0, 1, 2)
+    assert len(state.grid.labels) == MAX_LABELS and "lava" not in state.grid.labels
+    assert state.grid.get(24, 0).evidence == {"gravel": 1.0}
+
+
+def test_windows_labelled_unknown_add_c_r_and_count_but_no_class_evidence():
+    """A robot without a classifier sends {unknown: 1}, and a surface outside the library comes as
+    label unknown with some mass on known terrains: neither turns a grass cell into unknown or sand,
+    and no cell ever holds evidence for unknown."""
+    state = _state()
+    path = [(0.1, 0.1)]
+    state.apply_batch([synthetic_observation("r1", "a", 0, path, label="grass", cr=0.07)], 1.0)
+    state.apply_batch([synthetic_observation("r2", "b", 0, path, label="unknown", cr=0.01),
+                       synthetic_observation("r2", "b", 1, path, label="unknown", cr=0.01,
+                                             probabilities={"unknown": 0.55, "sand": 0.45}),
+                       synthetic_observation("r2", "b", 2, path, label="grass", cr=0.07,
+                                             probabilities={"grass": 0.8, "unknown": 0.2})], 2.0)
+    cell = state.grid.get(0, 0)
+    assert cell.evidence == pytest.approx({"grass": 1.8}) and cell.label() == "grass"
+    assert cell.count == 4 and cell.cr_mean == pytest.approx((0.07 + 0.01 + 0.01 + 0.07) / 4)
+    assert "unknown" not in state.grid.labels and "sand" not in state.grid.labels
+
+
 def test_a_restart_keeps_the_label_list_and_so_every_cell(tmp_path: Path):
     """A label with p = 0 carries no evidence, so a label list rebuilt from evidence lost it and
     re-ordered the rest, changing probabilities and the label layer's indices after a restart."""

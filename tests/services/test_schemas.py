@@ -35,6 +35,29 @@ def test_schema_files_match_models():
     assert stale_files() == []
 
 
+@pytest.mark.parametrize("change", [
+    {"probabilities": {"Not A Label": "x"}},  # a key no pattern matches, and a string value
+    {"probabilities": {"sand": 0.5, "t" * 60: 0.5}},
+    {"schema_version": True},
+])
+def test_the_json_schema_refuses_what_pydantic_refuses(change):
+    """The checked-in JSON Schema is the contract other languages validate against: it must refuse
+    what the models refuse (a dict with patterned keys is closed, the version a strict integer).
+    One difference JSON Schema cannot express: its "integer" is any number without a fraction, so
+    it takes ``1.0`` for an integer field, which the strict models refuse."""
+    import jsonschema_rs
+
+    from schemas.generate import JSON_DIR
+
+    validator = jsonschema_rs.validator_for(json.loads((JSON_DIR / "TerrainObservation.schema.json").read_text()))
+    doc = json.loads(_obs().to_json_bytes())
+    assert validator.is_valid(doc)
+    doc.update(change)
+    assert not validator.is_valid(doc)
+    with pytest.raises(WireError):
+        decode_json(TerrainObservation, json.dumps(doc).encode())
+
+
 def test_observation_round_trips_through_json():
     obs = _obs(probabilities={"tar_road": 0.8, "unknown": 0.2})
     back = decode_json(TerrainObservation, obs.to_json_bytes())
@@ -174,6 +197,16 @@ def test_key_helpers_and_robot_match():
     with pytest.raises(WireError) as info:
         check_key_robot("rollmap/robots/r1/pose", "observation", obs)
     assert info.value.reason == "bad_key"
+
+
+@pytest.mark.parametrize("key", ["rollmap/robots/r1\n/alive", "rollmap/robots/r1/alive\n",
+                                 "rollmap/map/q/run/run-a\n"])
+def test_an_id_with_a_final_newline_is_refused_as_pydantic_refuses_it(key):
+    """Python's ``$`` matches before a final newline; pydantic's patterns do not, so a key check that
+    let ``r1\n`` through admitted a robot no reply model could then hold."""
+    assert not keys.valid_robot_id("r1\n") and not keys.valid_run_id("run-a\n")
+    with pytest.raises(keys.KeyExprError):
+        keys.parse_run_query_key(key) if "/q/run/" in key else keys.parse_robot_key(key)
 
 
 def test_grid_reply_shape_and_error_reply():

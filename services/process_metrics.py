@@ -2,15 +2,18 @@
 router``): `MetricsEndpoint` serves `services.metrics.REGISTRY` at ``/metrics``, and
 `ProcessMetrics` keeps the process figures there: uptime, CPU time, resident memory, open files.
 
-The registry has no scrape-time callbacks, so the service calls `ProcessMetrics.update` from a loop
-it already runs; updates closer together than ``min_interval_s`` are skipped, so calling it per
-chunk costs nothing. Names follow Prometheus' process-collector conventions.
+The registry has no scrape-time callbacks, so `MetricsEndpoint` refreshes them from a thread of its
+own every ``min_interval_s`` (1 s): refreshed only from the service's work loop, they froze while a
+live robot's stream stalled, while it drained its outbox or waited for its router (a scrape then
+read an uptime of 0.00004 s for the whole stall). Names follow Prometheus' process-collector
+conventions.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import threading
 import time
 
 from services.metrics import REGISTRY, Registry, start_metrics_server
@@ -67,6 +70,7 @@ class MetricsEndpoint:
     def __init__(self, args: argparse.Namespace, service: str) -> None:
         self.port, self.host, self.service = args.metrics_port, args.metrics_host, service
         self._server = None
+        self._stop = threading.Event()
 
     def __enter__(self) -> ProcessMetrics | None:
         if self.port is None:
@@ -75,9 +79,16 @@ class MetricsEndpoint:
             self._server = start_metrics_server(self.port, host=self.host)
         except OSError as exc:
             raise OSError(f"--metrics-port {self.port}: {exc.strerror or exc}") from None
-        return ProcessMetrics(self.service)
+        process = ProcessMetrics(self.service)
+        threading.Thread(target=self._refresh, args=(process,), name="process-metrics", daemon=True).start()
+        return process
+
+    def _refresh(self, process: ProcessMetrics) -> None:
+        while not self._stop.wait(process.min_interval_s):
+            process.update()
 
     def __exit__(self, *exc) -> None:
+        self._stop.set()
         if self._server is not None:
             self._server.shutdown()
             self._server.server_close()

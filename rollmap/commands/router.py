@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
             if process is None:
                 stop.wait()
             else:
-                metrics = RouterMetrics(session, process)
+                metrics = RouterMetrics(session)
                 while not stop.wait(1.0):
                     metrics.update()
             log.info("router stopping")
@@ -64,21 +64,20 @@ def run(args: argparse.Namespace) -> int:
 
 
 class RouterMetrics:
-    """The router's gauges in `services.metrics.REGISTRY`, refreshed once a second by `run`."""
+    """The router's gauges in `services.metrics.REGISTRY`, refreshed once a second by `run` (the
+    process figures are the `MetricsEndpoint`'s own)."""
 
     KINDS = ("client", "peer", "router")
 
-    def __init__(self, session, process) -> None:
+    def __init__(self, session) -> None:
         from services.metrics import REGISTRY
 
         self.session = session
-        self.process = process
         self.sessions = REGISTRY.gauge("rollmap_router_sessions", "Zenoh sessions (transports) open, by remote kind")
         self.links = REGISTRY.gauge("rollmap_router_links", "Zenoh links (e.g. TCP connections) open")
         self.update()
 
     def update(self) -> None:
-        self.process.update()
         kinds = [str(t.whatami).lower() for t in self.session.info.transports()]
         for kind in self.KINDS:
             self.sessions.set(kinds.count(kind), kind=kind)

@@ -1,4 +1,4 @@
-"""``rollmap router --metrics-port``: a real router process scraped over HTTP while clients connect."""
+"""The `--metrics-port` of `rollmap router` and `rollmap robot`: real processes scraped over HTTP."""
 
 from __future__ import annotations
 
@@ -38,3 +38,19 @@ def test_router_metrics_count_its_client_sessions(service_children, tmp_path):
     assert wait_until(lambda: _series(metrics_port).get('rollmap_router_sessions{kind="client"}') == 0.0,
                       timeout_s=10), _series(metrics_port)
     assert httpx.get(f"http://127.0.0.1:{metrics_port}/other").status_code == 404
+
+
+def test_a_waiting_robots_process_figures_stay_current(service_children, tmp_path):
+    """The process figures are refreshed by the metrics endpoint itself: a robot that does no work
+    (here it waits for a router that is not there; a stalled live stream or an outbox drain are the
+    same) still shows its uptime growing between two scrapes."""
+    metrics_port = free_tcp_port()
+    robot = Child("robot", rollmap_command("robot", "--id", "r1", "--connect", f"tcp/127.0.0.1:{free_tcp_port()}",
+                                           "--outbox", str(tmp_path / "r1.sqlite"), "--metrics-port", str(metrics_port)),
+                  tmp_path / "robot.log")
+    service_children.append(robot.start())
+    robot.wait_tcp(metrics_port)
+    uptime = 'rollmap_uptime_seconds{service="robot"}'
+    first = _series(metrics_port)[uptime]
+    assert wait_until(lambda: _series(metrics_port)[uptime] >= first + 2.0, timeout_s=10), _series(metrics_port)
+    assert robot.stop(timeout_s=10) == 0, robot.log_tail()

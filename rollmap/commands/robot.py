@@ -249,7 +249,7 @@ def run(args: argparse.Namespace) -> int:
                      start, mission, outbox_path, "" if process is None else f", metrics on port {args.metrics_port}")
             time_scale = 0.0 if args.source == "live" else args.time_scale  # a live stream paces itself
             serve(session, robot_run, chunks, outbox=outbox, time_scale=time_scale, stop=stop, abort=abort,
-                  drain_timeout_s=args.drain_timeout, on_chunk=None if process is None else process.update)
+                  drain_timeout_s=args.drain_timeout)
     except OpenInterrupted as exc:  # Ctrl-C before any router answered: nothing ran, the outbox keeps its entries
         log.info("robot %s: %s", args.robot_id, exc)
     except (ValueError, OSError) as exc:  # a bad log (already reported on the status key) or metrics port

@@ -27,7 +27,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,7 +42,7 @@ from schemas.robot import (
 from services.estimator.calibration import classifier_window_config
 from services.estimator.classify import UNKNOWN, TerrainClassifier
 from services.estimator.features import WheelWindowStats, WindowFeatures
-from services.estimator.live import Discontinuity
+from services.estimator.live import Discontinuity, reported
 from services.estimator.logio import Chunk, iter_log_chunks
 from services.estimator.odometry import P_DISTANCE, P_X, P_Y, P_YAW, dead_reckoning_step
 from services.estimator.pipeline import Estimator, current_ref_limit_a, encoder_jump_limit
@@ -149,6 +149,7 @@ class RobotRun:
         self.distance_m = 0.0
         self.observations_published = 0
         self.windows_rejected = 0
+        self.discontinuities = 0
 
     @property
     def samples_seen(self) -> int:
@@ -217,9 +218,10 @@ class RobotRun:
         transient in the torques) and the pose and the distance driven move on by that travel
         (eq. (16)-(18) over one step, the first new sample's own increment included); else they
         start at rest and the pose stays where it was. Either way the settling is no steady window
-        (the detector needs constant speed), and a status message says what happened. When the
-        robot's clock went back (a restart, or a garbled time such as 1e306 s before it), the pose
-        and status schedules restart at the next sample: left on the old clock they would stay
+        (the detector needs constant speed), and a warning and a status message say what happened,
+        for the first breaks and then every so often (`live.reported`: a link breaking at every row
+        must not flood the log or the status key). When the robot's clock went back (a restart),
+        the pose and status schedules restart on the new clock: left on the old one they would stay
         silent until the new one caught up."""
         out = self.finish()
         pose = self.estimator.odometry.state.copy()
@@ -237,9 +239,15 @@ class RobotRun:
                                    start_pose=(float(pose[P_X]), float(pose[P_Y]), float(pose[P_YAW])),
                                    start_distance_m=float(pose[P_DISTANCE]), start_increment_counts=increment)
         self.distance_m = float(pose[P_DISTANCE])
-        out.append(self.status(self._state or "driving", f"input discontinuity: {gap.describe()}"))
+        self.discontinuities += 1
+        if reported(self.discontinuities):
+            log.warning("live input discontinuity (%d so far): %s; the estimator restarts at the next sample",
+                        self.discontinuities, gap.describe())
+            out.append(self.status(self._state or "driving",
+                                   f"input discontinuity ({self.discontinuities} so far): {gap.describe()}"))
         if not gap.after_s > gap.before_s:
-            self._next_pose_s = self._next_status_s = None
+            self._next_pose_s = None
+            self._next_status_s = gap.after_s + self.config.status_period_s
         return out
 
     def _pose(self, chunk) -> Outgoing:
@@ -378,15 +386,13 @@ def serve(
     stop: threading.Event | None = None,
     abort: threading.Event | None = None,
     drain_timeout_s: float = DRAIN_TIMEOUT_S,
-    on_chunk: Callable[[], None] | None = None,
 ) -> dict[str, int]:
     """Publish a whole run (until the chunks end or ``stop`` is set); returns message counts.
 
     Observations go through ``outbox`` (stored before they are published, re-sent until the mapper
     acknowledges them); at the end the robot waits up to ``drain_timeout_s`` (or until ``abort``)
     for those acknowledgements, and what stays unacknowledged is kept in the outbox for the next
-    start. ``on_chunk`` is called after each chunk (the CLI refreshes its process metrics there).
-    A live source's `Discontinuity` markers among the chunks make the run `RobotRun.resync`.
+    start. A live source's `Discontinuity` markers among the chunks make the run `RobotRun.resync`.
     """
     stop = stop or threading.Event()
     rid = run.config.robot_id
@@ -426,15 +432,12 @@ def serve(
                 if stop.is_set():
                     break
                 if isinstance(chunk, Discontinuity):
-                    log.warning("live input: %s; the estimator restarts at the next sample", chunk.describe())
                     DISCONTINUITIES.inc(reason=chunk.reason, robot_id=rid)
                     send(run.resync(chunk))
                     continue
                 time_s, current_ref_a, encoder_counts = chunk
                 send(run.feed(time_s, current_ref_a, encoder_counts))
                 metrics.chunk(time_s)
-                if on_chunk is not None:
-                    on_chunk()
                 if len(time_s):
                     pacer.wait_until(float(time_s[-1]))
         except ValueError as exc:  # a bad log or chunk: say so on the status key, then fail

@@ -12,6 +12,7 @@ import logging
 import os
 import socket
 import struct
+import subprocess
 import threading
 import time
 
@@ -19,8 +20,12 @@ import numpy as np
 import pytest
 
 from schemas.robot import Pose, RobotStatus, TerrainObservation, TorqueBatch
-from services.estimator.live import Discontinuity, LiveInput, LiveLogDecoder, live_chunks
-from services.estimator.logio import CSV_HEADER, ROW_DTYPE, LogFormatError, rmlog_header, rows_to_log, write_log
+from rollmap.supervisor import rollmap_command
+from services.estimator.live import MAX_BREAKS_IN_A_ROW, Discontinuity, LiveInput, LiveLogDecoder, live_chunks
+from services.estimator.logio import (
+    CSV_HEADER, RMLOG_HEADER_SIZE, ROW_DTYPE, LogFormatError, rmlog_header, rows_to_log, write_log,
+)
+from services.estimator.odometry import P_DISTANCE, P_X, P_Y, P_YAW
 from services.estimator.pipeline import current_ref_limit_a, encoder_jump_limit
 from services.estimator.service import RobotConfig, RobotRun
 from services.estimator.twin import simulate, straight_mission
@@ -140,29 +145,50 @@ def _csv_stream(rows) -> bytes:
     return (CSV_HEADER + "\n" + "".join(f"{t!r},{a!r},{b!r},{c},{d}\n" for t, a, b, c, d in rows)).encode()
 
 
-def test_a_time_far_beyond_the_clock_is_a_time_step_break_at_its_line_and_no_row_is_lost(profile):
-    """1e306 s is finite but no count of periods fits it: a time_step break (then the clock goes
-    back to the next good row), named by line, with every row of the same read kept."""
+def test_a_lone_row_with_a_time_far_beyond_the_clock_is_dropped_and_named_and_one_sample_is_lost(profile):
+    """1e306 s between two rows that follow on from each other is line noise, not two breaks: the
+    row is dropped and named, and the row after it is one sample lost. The decoder holds a row that
+    breaks continuity back until the next one arrives (here, the end of the stream)."""
     period = profile.timing.sample_period_s
     rows = [(k * period, 0.1, 0.1, k, k) for k in range(4)]
-    rows[2] = (1e306, 0.1, 0.1, 2, 2)  # line 4
-    pieces = _decoder(profile).push(_csv_stream(rows))
-    far, back = _breaks(pieces)
-    assert (far.reason, far.at, far.before_s, far.after_s) == ("time_step", "line 4", period, 1e306)
-    assert far.describe() == f"time_step at line 4, between t={period!r} s and t=1e+306 s"
-    assert (back.reason, back.at, back.travel_counts) == ("time_not_increasing", "line 5", None)
-    assert [len(p) for p in pieces if not isinstance(p, Discontinuity)] == [2, 1, 1]
-    assert _rows(pieces)["time_s"].tolist() == [0.0, period, 1e306, 3 * period]
+    rows[2] = (1e306, 0.1, 0.1, 9102313, 2)  # line 4
+    rejects: list[tuple[str, str]] = []
+    decoder = _decoder(profile, rejects)
+    pushed = decoder.push(_csv_stream(rows))
+    assert [len(p) for p in pushed] == [2]  # line 5 waits: is it a break, or is line 6 one?
+    pieces = pushed + decoder.finish()
+    assert rejects == [("out_of_sequence", f"robot-link: line 4: time 1e+306 s, counts (9102313, 2): out of sequence "
+                        f"between the rows before and after it (t={period!r} s and t={3 * period!r} s), which "
+                        "follow on from each other")]
+    (gap,) = _breaks(pieces)
+    assert (gap.reason, gap.at, gap.lost_samples, gap.travel_counts) == ("samples_lost", "line 5", 1, (2, 2))
+    assert _rows(pieces)["time_s"].tolist() == [0.0, period, 3 * period]
 
 
-def test_a_binary_row_with_a_time_far_beyond_the_clock_is_a_break_at_its_row(profile):
+def test_a_binary_row_with_a_time_far_beyond_the_clock_is_dropped_and_named(profile):
     period = profile.timing.sample_period_s
-    rows = np.zeros(4, ROW_DTYPE)
-    rows["time_s"] = np.arange(4) * period
+    rows = np.zeros(5, ROW_DTYPE)
+    rows["time_s"] = np.arange(5) * period
     rows["time_s"][2] = 1e306
-    pieces = _decoder(profile).push(rmlog_header(period, None) + rows.tobytes())
-    assert [(b.reason, b.at) for b in _breaks(pieces)] == [("time_step", "row 3"), ("time_not_increasing", "row 4")]
-    assert np.array_equal(_rows(pieces)["time_s"], rows["time_s"])
+    rejects: list[tuple[str, str]] = []
+    decoder = _decoder(profile, rejects)
+    pieces = decoder.push(rmlog_header(period, None) + rows.tobytes()) + decoder.finish()
+    assert [r for r, _ in rejects] == ["out_of_sequence"] and "row 3: time 1e+306 s" in rejects[0][1]
+    assert [(b.reason, b.at, b.lost_samples) for b in _breaks(pieces)] == [("samples_lost", "row 4", 1)]
+    assert _rows(pieces)["time_s"].tolist() == [0.0, period, 3 * period, 4 * period]
+
+
+def test_a_step_too_many_periods_to_count_is_a_time_step_without_travel(profile):
+    """Two garbled rows in a row are no lone row: breaks. 6.5e162 s rounds to a whole number of
+    periods, but one beyond 2**53 counts nothing, so it bounds no encoder increment either."""
+    period = profile.timing.sample_period_s
+    rows = [(k * period, 0.1, 0.1, k, k) for k in range(5)]
+    rows[2] = (6.534189219477724e+162, 0.1, 0.1, 9102313, 102315)
+    rows[3] = (1e306, 0.1, 0.1, 9102313, 102315)
+    decoder = _decoder(profile)
+    breaks = _breaks(decoder.push(_csv_stream(rows)) + decoder.finish())
+    assert [(b.reason, b.at, b.lost_samples, b.travel_counts) for b in breaks] == [
+        ("time_step", "line 4", 0, None), ("time_step", "line 5", 0, None), ("time_not_increasing", "line 6", 0, None)]
 
 
 def test_counts_outside_int64_and_digits_only_python_reads_are_not_numbers(profile):
@@ -216,7 +242,7 @@ def test_a_current_reference_beyond_the_plausible_is_dropped_and_named(profile):
     rows[3] = (3 * period, 0.1, -40.5, 3, 3)
     rejects: list[tuple[str, str]] = []
     decoder = _decoder(profile, rejects)
-    pieces = decoder.push(_csv_stream(rows))
+    pieces = decoder.push(_csv_stream(rows)) + decoder.finish()
     assert decoder.rejected == {"current_out_of_range": 2}
     assert [m for _, m in rejects] == [
         "robot-link: line 4, column 'current_ref_left_a': current reference 1e+100 A is beyond the plausible "
@@ -230,7 +256,7 @@ def test_a_current_reference_beyond_the_plausible_is_dropped_and_named(profile):
     binary = np.array(rows, dtype=ROW_DTYPE)
     rejects.clear()
     decoder = _decoder(profile, rejects)
-    pieces = decoder.push(rmlog_header(period, None) + binary.tobytes())
+    pieces = decoder.push(rmlog_header(period, None) + binary.tobytes()) + decoder.finish()
     assert [m for _, m in rejects] == [
         "robot-link: row 3, column 'current_ref_left_a': current reference 1e+100 A is beyond the plausible "
         "magnitude of 40 A",
@@ -335,7 +361,8 @@ def test_the_run_carries_on_across_lost_samples_with_the_pose_moved_by_the_encod
     cruise_nm = GRAVEL_CR * profile.body.wheel_radius_m * profile.normal_load_n("left")
     assert max(np.abs(cut_torque[t] - whole_torque[t]).max() for t in after) < cruise_nm / 2
     statuses = [RobotStatus.model_validate_json(m) for m in cut["status"]]
-    assert [s.detail for s in statuses if "discontinuity" in s.detail] == [f"input discontinuity: {gap.describe()}"]
+    assert [s.detail for s in statuses if "discontinuity" in s.detail] == [
+        f"input discontinuity (1 so far): {gap.describe()}"]
 
 
 def test_chunks_come_as_the_link_delivers_them_and_a_stop_ends_a_silent_link(profile, gravel, tmp_path):
@@ -431,14 +458,186 @@ def test_an_io_error_of_the_device_ends_the_stream_and_the_rows_before_it_are_ke
 
 
 def test_after_the_clock_went_back_poses_and_statuses_follow_the_new_clock(profile):
-    """A garbled 1e306 s row, then the right time again: without restarting the schedules, the
-    run would send no pose until its clock passed 1e306 s."""
+    """The microcontroller restarts 100 s into its run: without restarting the schedules, the run
+    would send no pose and no periodic status until its new clock passed 100 s."""
     period = profile.timing.sample_period_s
-    rows = [(k * period, 0.1, 0.1, 0, 0) for k in range(4000)]  # 2 s at rest
-    rows[2000] = (1e306, 0.1, 0.1, 0, 0)
-    _, messages = _run_over(profile, _decoder(profile).push(_csv_stream(rows)))
+    rows = [(100 + k * period, 0.1, 0.1, 0, 0) for k in range(2000)]  # 1 s at rest, then the restart
+    rows += [(k * period, 0.1, 0.1, 0, 0) for k in range(6000)]  # 3 s at rest on the new clock
+    decoder = _decoder(profile)
+    _, messages = _run_over(profile, decoder.push(_csv_stream(rows)) + decoder.finish())
     pose_times = [Pose.model_validate_json(m).time_s for m in messages["pose"]]
-    after = [t for t in pose_times if 1.0 < t < 1e300]
-    assert len(after) == 19 and after[-1] == pytest.approx(1.95, abs=period)  # 20 Hz on the new clock
+    after = [t for t in pose_times if t < 100]
+    assert len(after) == 60 and after[-1] == pytest.approx(3.0, abs=period)  # 20 Hz on the new clock
     statuses = [RobotStatus.model_validate_json(m) for m in messages["status"]]
-    assert [s.time_s for s in statuses if 1.0 < s.time_s < 1e300]  # a status on the new clock too
+    # every 2 s on the new clock, at the end of the 50 ms chunk that reaches it
+    assert [s.time_s for s in statuses if s.time_s < 100] == [pytest.approx(2.05, abs=period)]
+
+
+def _end_state(run: RobotRun) -> tuple[float, float, float, float]:
+    """(x_m, y_m, yaw_rad, distance_m) of the run's dead reckoning at its last sample."""
+    state = run.estimator.odometry.state
+    return float(state[P_X]), float(state[P_Y]), float(state[P_YAW]), float(state[P_DISTANCE])
+
+
+GARBLED_AT_4_S = [  # the reviewer's rows of a live link, in place of the 2 kHz row at t = 4.0 s (line 8002)
+    b"1e306,0.36,0.38,9102313,102315\n",
+    b"6.534189219477724e+162,0.36,0.38,9102313,102315\n",  # rounds to a whole number of periods
+]
+
+
+@pytest.mark.parametrize("garbled, rejected, reasons", [
+    ([GARBLED_AT_4_S[0]], 1, ["samples_lost"]),
+    ([GARBLED_AT_4_S[1]], 1, ["samples_lost"]),
+    (GARBLED_AT_4_S[::-1], 0, ["time_step", "time_step", "time_not_increasing"]),  # two in a row: breaks
+], ids=["1e306", "6.5e162", "both-in-a-row"])
+def test_a_garbled_time_and_count_do_not_move_the_pose(profile, gravel, garbled, rejected, reasons):
+    """A garbled row's counts (9 M counts, a wheel turning 70 m in no time) must never be the travel
+    across a gap: on the twin's 8 m straight the run ends where the clean run does."""
+    _, csv, _ = gravel
+    lines = csv.read_bytes().splitlines(keepends=True)
+    assert lines[8001].startswith(b"4.0,")
+    clean_run, _ = _run_over(profile, _decode_in_pieces(_decoder(profile), b"".join(lines), 100, 4))
+    decoder = _decoder(profile)
+    pieces = _decode_in_pieces(decoder, b"".join(lines[:8001] + garbled + lines[8001 + len(garbled):]), 100, 4)
+    assert decoder.rejected == ({"out_of_sequence": rejected} if rejected else {})
+    assert [b.reason for b in _breaks(pieces)] == reasons
+    assert [b.travel_counts is None for b in _breaks(pieces)] == [r != "samples_lost" for r in reasons]
+    run, _ = _run_over(profile, pieces)
+    x, y, yaw, distance = _end_state(run)
+    x0, y0, yaw0, distance0 = _end_state(clean_run)
+    assert x0 == pytest.approx(8.0, abs=0.08) and distance0 == pytest.approx(8.0, abs=0.08)
+    # the travel of the 1 or 2 rows lost is 0.5 m/s x 1.5 ms at most, when it is unknown
+    assert abs(x - x0) < 1e-3 and abs(y - y0) < 1e-3 and abs(yaw - yaw0) < 1e-3 and abs(distance - distance0) < 1e-3
+
+
+def _write_fifo(path, data: bytes, piece_bytes: int = 4096) -> threading.Thread:
+    """A writer thread feeding ``data`` to the FIFO at ``path`` in pieces, then closing it."""
+    def link():
+        with open(path, "wb", buffering=0) as fh:
+            for k in range(0, len(data), piece_bytes):
+                try:
+                    fh.write(data[k:k + piece_bytes])
+                except BrokenPipeError:  # the reader gave up on the stream
+                    return
+                time.sleep(0.001)
+
+    writer = threading.Thread(target=link)
+    writer.start()
+    return writer
+
+
+def _other_tick(robot_log, kind: str):
+    """The twin's log as a robot ticking at 1 kHz (every other row) or at 3 kHz (times scaled by 2/3)."""
+    if kind == "1kHz":
+        return robot_log.time_s[::2], robot_log.current_ref_a[::2], robot_log.encoder_counts[::2]
+    return robot_log.time_s * (2 / 3), robot_log.current_ref_a, robot_log.encoder_counts
+
+
+@pytest.mark.parametrize("kind, measured", [("1kHz", "0.001"), ("3kHz", "0.000333333")])
+def test_a_stream_at_another_tick_rate_is_one_error_naming_both_periods(profile, gravel, tmp_path, kind, measured):
+    """1 kHz rows into the 2 kHz profile: every row one sample lost (a new estimator and a status
+    per row); 3 kHz rows: within the observers' tolerance, so no break, but the wrong period."""
+    robot_log, _, _ = gravel
+    time_s, current_ref_a, counts = _other_tick(robot_log, kind)
+    data = _csv_stream(zip(time_s.tolist(), current_ref_a[:, 0].tolist(), current_ref_a[:, 1].tolist(),
+                           counts[:, 0].tolist(), counts[:, 1].tolist()))
+    fifo = tmp_path / "link"
+    os.mkfifo(fifo)
+    writer = _write_fifo(fifo, data)
+    got = []
+    try:
+        with pytest.raises(LogFormatError) as error:
+            got.extend(live_chunks(LiveInput(str(fifo)), _decoder(profile), 100, threading.Event()))
+    finally:
+        writer.join(timeout=10)
+    assert str(error.value) == (f"robot-link: line 12: time step {measured} s in 10 rows in a row, not the profile's "
+                                "sample_period_s 0.0005 s: the stream ticks at another rate than the profile's")
+    assert len([c for c in got if isinstance(c, Discontinuity)]) <= (9 if kind == "1kHz" else 0)
+
+
+def test_a_binary_stream_that_lost_a_byte_ends_with_an_error_after_a_bounded_run_of_breaks(profile, gravel):
+    """Over TCP, one byte of row 2001 lost: every later row is read shifted. The 2000 rows before
+    arrive exactly; then, instead of breaks to the end of the stream, one error."""
+    robot_log, _, rmlog = gravel
+    data = rmlog.read_bytes()
+    cut = RMLOG_HEADER_SIZE + 2000 * ROW_DTYPE.itemsize + 17
+    stream = rmlog_header(profile.timing.sample_period_s, None) + data[RMLOG_HEADER_SIZE:cut] + data[cut + 1:]
+    with socket.create_server(("127.0.0.1", 0)) as server:
+        server.settimeout(10)
+
+        def bridge():
+            connection, _ = server.accept()
+            with connection:
+                try:
+                    for k in range(0, len(stream), 8192):
+                        connection.sendall(stream[k:k + 8192])
+                        time.sleep(0.001)
+                except OSError:  # the reader closed the link on its error
+                    pass
+
+        writer = threading.Thread(target=bridge)
+        writer.start()
+        got = []
+        try:
+            with pytest.raises(LogFormatError, match=r"row \d+: stream lost alignment: (50 breaks in continuity|\d+ "
+                               "unreadable rows) in a row. A .rmlog row is a fixed 40-byte slice, so a byte lost or "
+                               "added on the link shifts every row after it: .rmlog needs a byte-exact transport"):
+                got.extend(live_chunks(LiveInput(f"tcp:127.0.0.1:{server.getsockname()[1]}"), _decoder(profile),
+                                       100, threading.Event()))
+        finally:
+            writer.join(timeout=10)
+    chunks = [c for c in got if not isinstance(c, Discontinuity)]
+    assert np.array_equal(np.concatenate([c[0] for c in chunks])[:2000], robot_log.time_s[:2000])
+    assert len(got) - len(chunks) < MAX_BREAKS_IN_A_ROW
+    assert sum(len(c[0]) for c in chunks) < 2000 + 2 * MAX_BREAKS_IN_A_ROW  # of the 32,000 rows in the stream
+
+
+@pytest.mark.parametrize("kind", ["1kHz-csv", "rmlog-lost-a-byte"])
+def test_the_robot_exits_2_with_one_error_line_on_a_stream_it_cannot_use(profile, gravel, tmp_path, kind):
+    """The whole command: ``rollmap robot --source live`` on standard input, a Zenoh peer of its own."""
+    robot_log, _, rmlog = gravel
+    if kind == "1kHz-csv":
+        time_s, current_ref_a, counts = _other_tick(robot_log, "1kHz")
+        stream = _csv_stream(zip(time_s.tolist(), current_ref_a[:, 0].tolist(), current_ref_a[:, 1].tolist(),
+                                 counts[:, 0].tolist(), counts[:, 1].tolist()))
+        expected = "rollmap robot: stdin: line 12: time step 0.001 s in 10 rows in a row, not the profile's"
+    else:
+        data = rmlog.read_bytes()
+        cut = RMLOG_HEADER_SIZE + 2000 * ROW_DTYPE.itemsize + 17
+        stream = rmlog_header(profile.timing.sample_period_s, None) + data[RMLOG_HEADER_SIZE:cut] + data[cut + 1:]
+        expected = "rollmap robot: stdin: row "
+    peer = tmp_path / "peer.json5"
+    peer.write_text('{mode: "peer", scouting: {multicast: {enabled: false}, gossip: {enabled: false}}, '
+                    'listen: {endpoints: []}, transport: {shared_memory: {enabled: false}}}')
+    done = subprocess.run(rollmap_command("robot", "--id", "r1", "--source", "live", "--live-input", "-",
+                                          "--zenoh-config", str(peer), "--outbox", str(tmp_path / "r1.sqlite"),
+                                          "--drain-timeout", "1"),
+                          input=stream, capture_output=True, timeout=120)
+    assert done.returncode == 2, done.stderr.decode()[-2000:]
+    assert done.stdout.decode().splitlines() == [next(line for line in done.stdout.decode().splitlines()
+                                                      if line.startswith(expected))]
+    if kind != "1kHz-csv":
+        assert "stream lost alignment" in done.stdout.decode()
+
+
+def test_breaks_are_logged_and_sent_as_statuses_for_the_first_ones_then_every_1000th(profile, gravel, caplog):
+    """A link losing one row in five for 4 s: 1,600 breaks, the pose carried across each by the
+    encoder travel; 21 warnings and 21 discontinuity statuses (the first 20 and the 1000th)."""
+    _, csv, _ = gravel
+    lines = csv.read_bytes().splitlines(keepends=True)[:8001]
+    lossy = [line for k, line in enumerate(lines) if k == 0 or k % 5]
+    clean_run, _ = _run_over(profile, _decode_in_pieces(_decoder(profile), b"".join(lines), 100, 5))
+    pieces = _decode_in_pieces(_decoder(profile), b"".join(lossy), 100, 5)
+    assert len(_breaks(pieces)) == 1600 - 1  # the last row (line 8001) is lost too: no break after it
+    with caplog.at_level(logging.WARNING, logger="services.estimator.service"):
+        run, messages = _run_over(profile, pieces)
+    warnings = [r.getMessage() for r in caplog.records if "discontinuity" in r.getMessage()]
+    statuses = map(RobotStatus.model_validate_json, messages["status"])
+    details = [s.detail for s in statuses if "discontinuity" in s.detail]
+    assert len(warnings) == len(details) == 21 and run.discontinuities == 1599
+    assert details[-1].startswith("input discontinuity (1000 so far): samples_lost at line ")
+    assert "live input discontinuity (1000 so far): samples_lost" in warnings[-1]
+    x, y, yaw, distance = _end_state(run)
+    x0, y0, yaw0, distance0 = _end_state(clean_run)
+    assert distance0 == pytest.approx(1.59, abs=0.01)  # 4 s accelerating from rest
+    assert abs(x - x0) < 2e-3 and abs(y - y0) < 2e-3 and abs(yaw - yaw0) < 2e-3 and abs(distance - distance0) < 2e-3

@@ -45,9 +45,9 @@ def test_a_waiting_robots_process_figures_stay_current(service_children, tmp_pat
     (here it waits for a router that is not there; a stalled live stream or an outbox drain are the
     same) still shows its uptime growing between two scrapes."""
     metrics_port = free_tcp_port()
-    robot = Child("robot", rollmap_command("robot", "--id", "r1", "--connect", f"tcp/127.0.0.1:{free_tcp_port()}",
-                                           "--outbox", str(tmp_path / "r1.sqlite"), "--metrics-port", str(metrics_port)),
-                  tmp_path / "robot.log")
+    argv = rollmap_command("robot", "--id", "r1", "--connect", f"tcp/127.0.0.1:{free_tcp_port()}",
+                           "--outbox", str(tmp_path / "r1.sqlite"), "--metrics-port", str(metrics_port))
+    robot = Child("robot", argv, tmp_path / "robot.log")
     service_children.append(robot.start())
     robot.wait_tcp(metrics_port)
     uptime = 'rollmap_uptime_seconds{service="robot"}'

@@ -51,7 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from rollmap.supervisor import die_with_supervisor
+    from rollmap.supervised import die_with_supervisor
 
     die_with_supervisor()
     args = build_parser().parse_args(argv)

@@ -9,13 +9,12 @@ session and its database cleanly, escalating to SIGTERM and SIGKILL only after a
 Each child runs in its own session (a terminal's Ctrl-C or hang-up reaches only the supervisor,
 which then stops the parts in order), so the kernel would not end them with the supervisor: on
 Linux each ``rollmap`` child asks for SIGTERM when the supervisor dies (``PR_SET_PDEATHSIG``,
-`die_with_supervisor`), so a SIGKILLed ``rollmap up`` does not leave an orphaned fleet holding its
+`rollmap.supervised`), so a SIGKILLed ``rollmap up`` does not leave an orphaned fleet holding its
 ports and files.
 """
 
 from __future__ import annotations
 
-import ctypes
 import logging
 import os
 import signal
@@ -29,11 +28,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
 
+from rollmap.supervised import SUPERVISOR_PID_ENV
+
 log = logging.getLogger(__name__)
-PR_SET_PDEATHSIG = 1
-"""``prctl`` option (linux/prctl.h): the signal a process gets when the thread that started it exits."""
-SUPERVISOR_PID_ENV = "ROLLMAP_SUPERVISOR_PID"
-"""Set by `Child.start` to the supervisor's pid, read by `die_with_supervisor`."""
 
 
 def free_tcp_port() -> int:
@@ -68,22 +65,6 @@ def wait_until(fn, timeout_s: float = 20.0, every_s: float = 0.2):
         if result or time.monotonic() > deadline:
             return result
         time.sleep(every_s)
-
-
-def die_with_supervisor() -> None:
-    """Called first by every ``rollmap`` process: one a supervisor started (`SUPERVISOR_PID_ENV` set
-    by `Child.start`) asks the kernel for SIGTERM when the supervisor dies, and ends at once when it
-    is already gone. Done in the child itself rather than in a ``preexec_fn``, which may deadlock a
-    fork from a process with threads (every Zenoh process has some). The variable is removed, so the
-    child's own children (``rollmap paper``'s workers) are not tied to the supervisor. The kernel
-    sends the signal when the *thread* that started the child ends, so children are to be started
-    from a thread that lives as long as they should (``rollmap up`` and the tests: the main one)."""
-    supervisor = os.environ.pop(SUPERVISOR_PID_ENV, None)
-    if supervisor is None or not sys.platform.startswith("linux"):
-        return
-    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-    if os.getppid() != int(supervisor):
-        os.kill(os.getpid(), signal.SIGTERM)
 
 
 class ChildFailed(RuntimeError):

@@ -15,7 +15,6 @@ Every test checks in /proc that no process of its fleet is left.
 from __future__ import annotations
 
 import os
-import random
 import signal
 import sys
 import time
@@ -23,14 +22,7 @@ import time
 import httpx
 import pytest
 
-from rollmap.supervisor import Child, rollmap_command, stop_together, tcp_port_in_use, wait_until
-
-
-def _port(lo: int = 18800, hi: int = 18999) -> int:
-    """A port of [lo, hi] that nothing listens on (the ranges these tests may use)."""
-    ports = list(range(lo, hi + 1))
-    random.shuffle(ports)
-    return next(p for p in ports if not tcp_port_in_use(p))
+from rollmap.supervisor import Child, free_tcp_port, rollmap_command, stop_together, tcp_port_in_use, wait_until
 
 
 def _pids_with(text: str, *more: str) -> list[int]:
@@ -65,14 +57,14 @@ def _kill_left(text: str) -> None:
 SERVICES_WAITING = {
     "robot": lambda tmp: ["robot", "--id", "r9", "--outbox", str(tmp / "r9.sqlite")],
     "mapper": lambda tmp: ["mapper", "--db", str(tmp / "map.sqlite")],
-    "api": lambda tmp: ["api", "--host", "127.0.0.1", "--port", str(_port())],
+    "api": lambda tmp: ["api", "--host", "127.0.0.1", "--port", str(free_tcp_port())],
 }
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 @pytest.mark.parametrize("service", SERVICES_WAITING)
 def test_a_service_waiting_for_its_router_stops_at_once_on_a_signal(tmp_path, service, sig):
-    endpoint = f"tcp/127.0.0.1:{_port(17800, 17999)}"  # no router there
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"  # no router there
     child = Child(service, rollmap_command(*SERVICES_WAITING[service](tmp_path), "--connect", endpoint),
                   tmp_path / f"{service}.log").start()
     try:
@@ -94,7 +86,7 @@ def test_a_service_waiting_for_its_router_stops_at_once_on_a_signal(tmp_path, se
 
 
 def test_a_mapper_waiting_for_its_router_starts_when_the_router_comes(tmp_path):
-    endpoint = f"tcp/127.0.0.1:{_port(17800, 17999)}"
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     mapper = Child("mapper", rollmap_command("mapper", "--connect", endpoint, "--db", str(tmp_path / "map.sqlite")),
                    tmp_path / "mapper.log").start()
     router = Child("router", rollmap_command("router", "--listen", endpoint), tmp_path / "router.log")
@@ -143,9 +135,7 @@ def test_stop_together_shares_one_deadline_per_step_and_marks_the_killed(tmp_pat
 def _start_up(tmp_path, robots: int) -> tuple[Child, int, str]:
     """``rollmap up --robots N`` at 4x real time until the API sees every robot online; (child, router
     port, API URL)."""
-    router_port, api_port = _port(), _port()
-    while api_port == router_port:
-        api_port = _port()
+    router_port, api_port = free_tcp_port(), free_tcp_port()
     up = Child("up", rollmap_command("up", "--robots", str(robots), "--time-scale", "4", "--data-dir",
                                      str(tmp_path / "data"), "--router-port", str(router_port),
                                      "--api-port", str(api_port)), tmp_path / "up.log").start()

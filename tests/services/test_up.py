@@ -146,9 +146,7 @@ def test_up_refuses_an_unusable_data_dir_before_starting_anything(tmp_path, case
 
 
 def test_up_refuses_a_data_dir_whose_map_another_mapper_holds(tmp_path, service_children):
-    from rollmap.supervisor import tcp_port_in_use
-
-    port = next(p for p in range(17800, 18000) if not tcp_port_in_use(p))
+    port = free_tcp_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     data = tmp_path / "data"
     router = Child("router", rollmap_command("router", "--listen", endpoint), tmp_path / "router.log")

@@ -62,12 +62,11 @@ def _steady_windows(paths: list[Path], profile, desc: str, window_config=None) -
     from tqdm import tqdm
 
     from services.estimator.logio import read_log
-    from services.estimator.pipeline import WindowConfig, current_ref_limit_a, encoder_jump_limit, estimate_log
+    from services.estimator.pipeline import WindowConfig, estimate_log, log_reader_limits
 
     windows = []
     for path in tqdm(paths, desc=desc, unit="log", file=sys.stderr, disable=None):
-        log = read_log(path, sample_period_s=profile.timing.sample_period_s,
-                       max_counts_per_sample=encoder_jump_limit(profile), max_current_a=current_ref_limit_a(profile))
+        log = read_log(path, **log_reader_limits(profile))
         windows.extend(estimate_log(profile, log, window_config=window_config or WindowConfig()).windows)
     return windows
 

@@ -76,12 +76,11 @@ def run(args: argparse.Namespace) -> int:
 def load_inputs(log_path: Path, profile_path: Path | None):
     """The profile and the validated log; raises ``ProfileError``/``LogFormatError`` (ValueErrors)."""
     from services.estimator.logio import read_log
-    from services.estimator.pipeline import current_ref_limit_a, encoder_jump_limit
+    from services.estimator.pipeline import log_reader_limits
     from services.estimator.profile import load_profile
 
     profile = load_profile(profile_path)
-    log = read_log(log_path, sample_period_s=profile.timing.sample_period_s,
-                   max_counts_per_sample=encoder_jump_limit(profile), max_current_a=current_ref_limit_a(profile))
+    log = read_log(log_path, **log_reader_limits(profile))
     return profile, log
 
 

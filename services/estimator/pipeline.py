@@ -116,6 +116,15 @@ def current_ref_limit_a(profile: RobotProfile) -> float:
     return CURRENT_REF_LIMIT_FACTOR * max(getattr(profile.motor, w).current_limit_a for w in WHEELS)
 
 
+def log_reader_limits(profile: RobotProfile) -> dict:
+    """The keyword arguments that make a log reader (``logio.read_log``, ``logio.iter_log_chunks``)
+    refuse what this profile's estimator would: another sample period, an encoder jump beyond
+    `encoder_jump_limit`, a current beyond `current_ref_limit_a`. The reader's error names the file
+    and line; the estimator's only the sample."""
+    return {"sample_period_s": profile.timing.sample_period_s, "max_counts_per_sample": encoder_jump_limit(profile),
+            "max_current_a": current_ref_limit_a(profile)}
+
+
 class EstimatorInputError(ValueError):
     """A chunk the estimator cannot use; the message names the sample and the field."""
 

@@ -45,7 +45,7 @@ from services.estimator.features import WheelWindowStats, WindowFeatures
 from services.estimator.live import Discontinuity, reported
 from services.estimator.logio import Chunk, iter_log_chunks
 from services.estimator.odometry import P_DISTANCE, P_X, P_Y, P_YAW, dead_reckoning_step
-from services.estimator.pipeline import Estimator, current_ref_limit_a, encoder_jump_limit
+from services.estimator.pipeline import Estimator, log_reader_limits
 from services.estimator.profile import WHEELS, RobotProfile
 from services.estimator.windows import WindowConfig
 from services.estimator.outbox import Outbox, OutboxPublisher
@@ -311,9 +311,7 @@ def sim_chunks(twin, chunk_samples: int) -> Iterator[Chunk]:
 def replay_chunks(path, chunk_samples: int, profile: RobotProfile) -> Iterator[Chunk]:
     """A recorded robot log (CSV or .rmlog) read chunk by chunk, checked against the estimator's
     input limits, so that a bad row is an error naming its file and line."""
-    for part in iter_log_chunks(path, chunk_samples, sample_period_s=profile.timing.sample_period_s,
-                                max_counts_per_sample=encoder_jump_limit(profile),
-                                max_current_a=current_ref_limit_a(profile)):
+    for part in iter_log_chunks(path, chunk_samples, **log_reader_limits(profile)):
         yield part.time_s, part.current_ref_a, part.encoder_counts
 
 

@@ -195,18 +195,19 @@ def _locked_library(path: Path) -> Iterator[Path]:
 
 def run_terrain(args: argparse.Namespace) -> int:
     from services.estimator.calibration import classifier_window_config, terrain_signature
-    from services.estimator.classify import UNKNOWN
-    from services.estimator.library import LibraryError, save_library
+    from services.estimator.library import LibraryError, save_library, terrain_count_problem, terrain_name_problem
     from services.estimator.logio import LogFormatError
     from services.estimator.pipeline import EstimatorInputError
     from services.estimator.profile import ProfileError, load_profile
 
-    if args.label == UNKNOWN or not args.label.strip():
-        return _error("terrain", f"--label {args.label!r} is reserved or empty; name the surface")
+    if problem := terrain_name_problem(args.label):  # the library would refuse it, after every log was read
+        return _error("terrain", f"--label {args.label!r} {problem}; name the surface")
     try:
         profile = load_profile(args.profile)
         with _locked_library(args.library) as target:  # where it cannot be written, fail now, not after the logs
-            _library_to_extend(args.library)
+            terrains = _library_to_extend(args.library).terrains
+            if problem := terrain_count_problem(len(terrains.keys() | {args.label})):
+                raise LibraryError(f"{args.library}: no room for --label {args.label!r}: {problem}")
             tempfile.TemporaryFile(dir=target.parent).close()
         windows = _steady_windows(args.logs, profile, f"calibrate {args.label}",
                                   classifier_window_config(args.window_s))

@@ -3,14 +3,16 @@
 Prints the steady straight windows with their features (mean rolling torque, C_r, 3 dB cutoff,
 eccentricity) and the dead-reckoned path: a table for people, or with ``--json`` one JSON object
 (``estimate_document``) for programs. A log or profile that cannot be used exits with status 2
-and a message naming the file, line and column (or the profile field). With ``--library L`` every window also carries ``terrain``:
-the classified ``label``, ``probabilities`` over the library's terrains and ``unknown``, and the
-``method`` (``services.estimator.classify``).
+and a message naming the file, line and column (or the profile field). With ``--library L`` every
+window also carries ``terrain``: the classified ``label``, ``probabilities`` over the library's
+terrains and ``unknown``, and the ``method`` (``services.estimator.classify``); a library the
+classifier cannot use exits with status 2 too, before the log is estimated.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -44,33 +46,41 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
-
     try:
         profile, log = load_inputs(args.log, args.profile)
-        library = None
-        if args.library is not None:
-            from services.estimator.library import load_library
-
-            library = load_library(args.library)
-        result = estimate(profile, log, args.window_s, for_classifier=library is not None)
-        classes = None
-        if library is not None:
-            from services.estimator.classify import classify_windows
-
-            classes = classify_windows(result.windows, library, method=args.method)
+        classifier = None if args.library is None else load_classifier(args.library, args.method)
+        result = estimate(profile, log, args.window_s, for_classifier=classifier is not None)
+        document = estimate_document(result, path_rate_hz=args.path_rate_hz)
+        for window, terrain in zip(document["windows"], classifier.classify(result.windows) if classifier else []):
+            window["terrain"] = terrain.to_dict()
+        text = json_text(document) if args.json else format_table(document)
     except ValueError as exc:
         print(f"rollmap estimate: {exc}", file=sys.stderr)
         return 2
-    document = estimate_document(result, path_rate_hz=args.path_rate_hz)
-    for window, terrain in zip(document["windows"], classes or []):
-        window["terrain"] = terrain.to_dict()
-    if args.json:
-        json.dump(document, sys.stdout, allow_nan=False)
-        sys.stdout.write("\n")
-    else:
-        sys.stdout.write(format_table(document))
+    sys.stdout.write(text)
     return 0
+
+
+def json_text(document: dict) -> str:
+    """``document`` as one line of JSON; a NaN or infinity in it (JSON has neither) is a ValueError
+    saying so, reported like any bad input, instead of a traceback after part of the output."""
+    try:
+        return json.dumps(document, allow_nan=False) + "\n"
+    except ValueError as exc:
+        raise ValueError(f"--json: the result holds a number JSON cannot carry ({exc})") from exc
+
+
+def load_classifier(path: Path, method: str):
+    """The classifier of ``method`` over the library at ``path``, built before any log is estimated; a
+    library whose numbers the classifier cannot use (a std of 1e200) raises ``LibraryError`` naming the file."""
+    from services.estimator.classify import TerrainClassifier
+    from services.estimator.library import LibraryError, load_library
+
+    library = load_library(path)
+    try:
+        return TerrainClassifier(library, method=method)
+    except ValueError as exc:
+        raise LibraryError(f"{path}: {exc}") from exc
 
 
 def load_inputs(log_path: Path, profile_path: Path | None):

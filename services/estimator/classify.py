@@ -11,10 +11,11 @@ Two observation models, both Gaussian class-conditional likelihoods built from t
   a 5 s periodogram (which fails outright on some windows); log scale makes multiplicative
   spreads symmetric, the full covariance captures that neighbouring bands move together.
 
-``unknown`` is an explicit hypothesis whose likelihood equals the nearest terrain's density
-at its Mahalanobis gate radius (the ``gate_quantile`` of the chi-square, or for the rich model
-of the Hotelling F distribution for the number of calibration windows): a window outside every
-terrain's gate is more likely ``unknown`` than anything in the library, a window inside is not.
+``unknown`` is an explicit hypothesis whose likelihood is set from the terrains' densities at
+their Mahalanobis gate radii (the ``gate_quantile`` of the chi-square, or for the rich model of
+the Hotelling F distribution for the number of calibration windows) so that a window outside every
+terrain's gate is more likely ``unknown`` than anything in the library, a window inside one is not
+(``observation_log_likelihoods``).
 
 Smoothing along the path is a forward HMM/Bayes filter over the same states: between two
 windows the terrain is redrawn (uniformly over all states) with probability
@@ -34,9 +35,8 @@ from scipy.special import logsumexp
 from scipy.stats import chi2
 from scipy.stats import f as f_dist
 
-from services.estimator.library import TerrainLibrary
+from services.estimator.library import UNKNOWN, TerrainLibrary
 
-UNKNOWN = "unknown"
 METHODS = ("rich", "paper")
 # Octave bands of the relative texture spectrum: PSD / (mean rolling torque)^2, in 1/Hz. Its level
 # is the surface roughness (texture RMS relative to C_r N R), its shape the corner frequency, and
@@ -108,6 +108,21 @@ DEFAULT_GATE_QUANTILE = 0.9999
 RICH_PRIOR_WINDOWS = len(RICH_FEATURES) + 2
 
 
+def shrinkage_target(pooled: np.ndarray) -> np.ndarray:
+    """The covariance every terrain's own is shrunk toward: the pooled within-terrain one, or, when
+    that is singular, its diagonal (the per-feature variances pooled over the terrains).
+
+    The pooled covariance is singular when the library holds fewer degrees of freedom (sum of n - 1)
+    than features, e.g. one terrain calibrated from 3-5 windows: its 2-4 windows' differences span
+    only that many directions, and a fresh window of the same surface, off that subspace by its
+    ordinary scatter, would be tens of sigma away (only the ridge would stand between it and an
+    infinite distance). Every per-feature variance is still estimated, so the diagonal keeps each
+    feature's spread and drops only the correlations that cannot be estimated yet.
+    """
+    k = pooled.shape[0]
+    return pooled if np.linalg.matrix_rank(pooled, hermitian=True) == k else np.diag(np.diag(pooled))
+
+
 def gaussian_classes(library: TerrainLibrary, method: str, *, gate_quantile: float = DEFAULT_GATE_QUANTILE,
                      ridge_frac: float = 1e-3) -> GaussianClasses:
     """Build the observation model of ``method`` from the library's statistics.
@@ -115,7 +130,8 @@ def gaussian_classes(library: TerrainLibrary, method: str, *, gate_quantile: flo
     ``paper``: independent Gaussians on C_r and cutoff with the library's std, chi-square gate.
     ``rich``: each terrain's covariance is shrunk toward the covariance pooled over all terrains
     (in log features the spread of a periodogram band or of C_r is nearly the same on every
-    surface, so a terrain calibrated from a few windows borrows the others' shape), inflated to
+    surface, so a terrain calibrated from a few windows borrows the others' shape), or toward its
+    diagonal while the library has too few windows for it to be invertible (``shrinkage_target``), inflated to
     the predictive ``(n+1)/n`` of a new window, with a Hotelling (F-distribution) gate for the
     effective number of windows instead of the chi-square one that would assume it known exactly.
     """
@@ -125,34 +141,65 @@ def gaussian_classes(library: TerrainLibrary, method: str, *, gate_quantile: flo
         raise ValueError("the terrain library holds no terrains")
     names = tuple(library.terrains)
     sigs = list(library.terrains.values())
-    if method == "paper":
-        means = np.array([[s.cr_mean, s.cutoff_hz_mean] for s in sigs])
-        covs = np.array([np.diag([s.cr_std**2, s.cutoff_hz_std**2]) for s in sigs])
-        gate_d2 = np.full(len(sigs), float(chi2.ppf(gate_quantile, 2)))
-    else:
-        if tuple(library.feature_names) != RICH_FEATURES:
-            raise ValueError(
-                f"library feature_names {library.feature_names} do not match this classifier's {RICH_FEATURES}; "
-                "recalibrate the library"
-            )
-        k = len(RICH_FEATURES)
-        means = np.array([s.feature_mean for s in sigs], dtype=float)
-        sample = np.array([s.feature_cov for s in sigs], dtype=float)
-        n = np.array([s.n_windows for s in sigs], dtype=float)
-        dof = n - 1.0
-        pooled = np.tensordot(dof, sample, axes=1) / dof.sum()
-        m = dof + RICH_PRIOR_WINDOWS
-        covs = (dof[:, None, None] * sample + RICH_PRIOR_WINDOWS * pooled) / m[:, None, None]
-        covs = covs * ((n + 1.0) / n)[:, None, None]
-        # A small ridge keeps a nearly singular covariance invertible.
-        covs = covs + ridge_frac * np.trace(covs, axis1=1, axis2=2)[:, None, None] / k * np.eye(k)
-        gate_d2 = k * m / (m - k + 1.0) * f_dist.ppf(gate_quantile, k, m - k + 1.0)
-    sign, log_dets = np.linalg.slogdet(covs)
-    if np.any(sign <= 0):
-        bad = [n for n, s in zip(names, sign) if s <= 0]
-        raise ValueError(f"terrain covariance not positive definite for {bad}")
-    window_s = np.array([s.window_s_mean if s.window_s_mean is not None else math.nan for s in sigs])
-    return GaussianClasses(names, means, np.linalg.inv(covs), log_dets, np.asarray(gate_d2, dtype=float), window_s)
+    with np.errstate(all="ignore"):  # overflow and underflow are refused below, by name
+        if method == "paper":
+            fields = ("cr_mean/cutoff_hz_mean", "cr_std/cutoff_hz_std")
+            means = np.array([[s.cr_mean, s.cutoff_hz_mean] for s in sigs])
+            covs = np.array([np.diag(np.square([s.cr_std, s.cutoff_hz_std])) for s in sigs])
+            gate_d2 = np.full(len(sigs), float(chi2.ppf(gate_quantile, 2)))
+        else:
+            if tuple(library.feature_names) != RICH_FEATURES:
+                raise ValueError(
+                    f"library feature_names {library.feature_names} do not match this classifier's {RICH_FEATURES}; "
+                    "recalibrate the library"
+                )
+            fields = ("feature_mean", "feature_cov (shrunk toward the one pooled over all terrains)")
+            k = len(RICH_FEATURES)
+            means = np.array([s.feature_mean for s in sigs], dtype=float)
+            sample = np.array([s.feature_cov for s in sigs], dtype=float)
+            n = np.array([s.n_windows for s in sigs], dtype=float)
+            dof = n - 1.0
+            target = shrinkage_target(np.tensordot(dof, sample, axes=1) / dof.sum())
+            m = dof + RICH_PRIOR_WINDOWS
+            covs = (dof[:, None, None] * sample + RICH_PRIOR_WINDOWS * target) / m[:, None, None]
+            covs = covs * ((n + 1.0) / n)[:, None, None]
+            # A small ridge keeps a nearly singular covariance invertible.
+            covs = covs + ridge_frac * np.trace(covs, axis1=1, axis2=2)[:, None, None] / k * np.eye(k)
+            gate_d2 = k * m / (m - k + 1.0) * f_dist.ppf(gate_quantile, k, m - k + 1.0)
+        window_s = np.array([s.window_s_mean if s.window_s_mean is not None else math.nan for s in sigs])
+        return _usable_classes(names, means, covs, np.asarray(gate_d2, dtype=float), window_s, method, fields)
+
+
+def _usable_classes(names: tuple[str, ...], means: np.ndarray, covs: np.ndarray, gate_d2: np.ndarray,
+                    window_s: np.ndarray, method: str, fields: tuple[str, str]) -> GaussianClasses:
+    """``GaussianClasses`` of these covariances, or ValueError naming the terrain and library field whose
+    numbers, finite in the file but absurd (a std of 1e200, a mean of 1e308), would overflow to an
+    infinite variance, a zero one, or a window distance of inf or NaN: the classifier would then
+    crash or call every window by a NaN probability, far from the number that caused it."""
+    mean_field, spread_field = fields
+    finite_covs = np.all(np.isfinite(covs), axis=(1, 2))
+    sign, log_dets = np.linalg.slogdet(np.where(finite_covs[:, None, None], covs, np.eye(covs.shape[1])))
+    for name, ok, s, log_det in zip(names, finite_covs, sign, log_dets):
+        if not (ok and s > 0 and np.isfinite(log_det)):
+            raise ValueError(f"terrain {name!r}: {spread_field} give the {method} classifier no finite, positive "
+                             "definite covariance (a variance overflows or underflows to 0)")
+    inv_covs = np.linalg.inv(covs)
+    for name, inv in zip(names, inv_covs):
+        if not np.all(np.isfinite(inv)):
+            raise ValueError(f"terrain {name!r}: {spread_field} are too small for the {method} classifier: "
+                             "the inverse covariance overflows")
+    classes = GaussianClasses(names, means, inv_covs, log_dets, gate_d2, window_s)
+    from_origin = mahalanobis_sq(np.zeros((1, classes.dim)), classes)[0]
+    for name, d2 in zip(names, from_origin):  # first, so that a huge mean is named, not the terrains it is far from
+        if not np.isfinite(d2):
+            raise ValueError(f"terrain {name!r}: {mean_field} is too large for the {method} classifier: "
+                             f"a window's squared distance to it over its {spread_field} overflows")
+    apart = np.argwhere(~np.isfinite(mahalanobis_sq(means, classes)))  # (window's terrain, class) pairs
+    if apart.size:
+        j, i = apart[0]
+        raise ValueError(f"terrains {names[j]!r} and {names[i]!r}: a window at the {mean_field} of the first is at "
+                         f"an infinite squared distance from the second over its {spread_field} ({method} classifier)")
+    return classes
 
 
 def mahalanobis_sq(x: np.ndarray, classes: GaussianClasses) -> np.ndarray:
@@ -166,28 +213,36 @@ def observation_log_likelihoods(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per window log-likelihood of every terrain plus ``unknown`` (last column), and d^2 to the nearest.
 
-    The ``unknown`` likelihood is the density of the terrain nearest relative to its gate,
-    evaluated at that gate: that terrain wins exactly inside its gate. A window shorter than the
-    terrain's calibration windows (``duration_s``) gets the covariance scaled up by the ratio
-    (means and spectra average over fewer samples). Rows with a non-finite feature carry no
-    terrain evidence: they are ``unknown``.
+    ``unknown`` keeps the documented rule exactly: a window outside every terrain's gate is more
+    likely ``unknown`` than any terrain, a window inside some gate is not. With ``g_j`` terrain j's
+    density at its own gate and ``l_j`` its density at the window, ``l_j >= g_j`` exactly inside
+    that gate, and ``unknown``'s log-likelihood is ``min(max_j g_j, max_j l_j - max_j (l_j - g_j))``:
+    outside every gate the last term is negative and ``max_j g_j > max_j l_j``, so both bounds lie
+    above every terrain; inside a gate the second is at most ``max_j l_j``. Deep inside one terrain's
+    gate and far from the others it is that terrain's gate density (the single-terrain picture);
+    it is continuous in the window, so the posterior does not jump where the nearest terrain changes.
+    (Taking the gate density of the terrain nearest relative to its gate instead let a tighter
+    terrain, itself outside its gate, beat ``unknown``.)
+
+    A window shorter than the terrain's calibration windows (``duration_s``) gets the covariance
+    scaled up by the ratio (means and spectra average over fewer samples). Rows with a non-finite
+    feature carry no terrain evidence: they are ``unknown``.
     """
     k = classes.dim
     scale = np.ones((len(x), len(classes.names)))
     if duration_s is not None and classes.window_s is not None:
         ratio = classes.window_s[None, :] / np.asarray(duration_s, dtype=float)[:, None]
         scale = np.where(np.isfinite(ratio), np.maximum(ratio, 1.0), 1.0)
-    d2 = mahalanobis_sq(x, classes) / scale
+    finite = np.all(np.isfinite(x), axis=1)
+    d2 = mahalanobis_sq(np.where(finite[:, None], x, 0.0), classes) / scale  # non-finite rows: replaced below
     norm = -0.5 * (classes.log_dets[None, :] + k * np.log(scale) + k * math.log(2 * math.pi))
     ll = norm - 0.5 * d2
-    finite = np.all(np.isfinite(x), axis=1)
-    d2_safe = np.where(finite[:, None], d2, np.inf)
-    nearest = np.argmin(np.where(finite[:, None], d2 / classes.gate_d2[None, :], 0.0), axis=1)
-    rows = np.arange(len(x))
-    ll_unknown = norm[rows, nearest] - 0.5 * classes.gate_d2[nearest]
+    at_gate = norm - 0.5 * classes.gate_d2[None, :]
+    depth = 0.5 * (classes.gate_d2[None, :] - d2)  # ll - at_gate: > 0 inside the gate
+    ll_unknown = np.minimum(at_gate.max(axis=1), ll.max(axis=1) - depth.max(axis=1))
     ll = np.where(finite[:, None], ll, -np.inf)
     ll_unknown = np.where(finite, ll_unknown, 0.0)
-    return np.column_stack([ll, ll_unknown]), d2_safe.min(axis=1)
+    return np.column_stack([ll, ll_unknown]), np.where(finite, d2.min(axis=1), np.inf)
 
 
 def switch_probability(distance_m: np.ndarray, patch_length_m: float) -> np.ndarray:

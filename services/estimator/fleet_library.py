@@ -2,11 +2,13 @@
 
 Why a library of its own: a signature's spread depends on the window length it was computed on
 (a 2.5 s window's C_r and spectral bands scatter more than a 5 s window's), and the mapping
-windows are short so that few of them straddle a terrain boundary. Classified against the 5 s
-library (``twin_default.toml``), 2.5 s windows on rough ground fall outside the gate and come out
-``unknown``. This library is calibrated exactly like the shipped one (``terrain_signature`` over
-steady windows of the twin on each terrain) but with the robots' own window length and at the
-speeds the generated missions drive.
+windows are short so that few of them straddle a terrain boundary. The classifier allows for a
+window shorter than the library's by scaling each terrain's covariance by the ratio of the window
+lengths (``classify.observation_log_likelihoods``), so 2.5 s twin windows are classified correctly
+against the 5 s library (``twin_default.toml``) too; but that scaling is an approximation (spread
+in inverse proportion to the duration), while this library measures the spread at the robots' own
+window length and at the speeds the generated missions drive. It is calibrated exactly like the
+shipped one (``terrain_signature`` over steady windows of the twin on each terrain).
 
 Regenerate the shipped file with ``python -m services.estimator.fleet_library``.
 """

@@ -10,7 +10,10 @@ One TOML file, kept as reviewable text, holds per terrain:
   because raw torque depends on the robot's weight and wheel size while C_r does not.
 
 Loading is strict (unknown keys rejected, shapes checked) and every problem names the file and
-the field, so a hand-edited library fails loudly instead of classifying against garbage.
+the field, so a hand-edited library fails loudly instead of classifying against garbage. Terrain
+names are checked against the wire's ``Label`` type and counted against ``MAX_LABELS`` here, because
+every window's ``TerrainObservation`` carries one probability per terrain (and ``unknown``): a name
+the wire refuses would make the robot publish no observation at all.
 """
 
 from __future__ import annotations
@@ -23,14 +26,40 @@ from pathlib import Path
 
 import numpy as np
 import tomli_w
-from pydantic import Field, model_validator
+from pydantic import Field, TypeAdapter, ValidationError, model_validator
 
+from schemas.base import MAX_LABELS, Label
 from services.estimator.tomlfile import DataFileError, Strict, read_toml
 from services.textfile import make_directory, replace_text_atomically
 
 LIBRARY_DIR = Path(__file__).with_name("libraries")
 DEFAULT_LIBRARY = LIBRARY_DIR / "twin_default.toml"
 SCHEMA_VERSION = 1
+UNKNOWN = "unknown"
+"""The classifier's state for a surface no signature fits; no terrain may be called so."""
+MAX_TERRAINS = MAX_LABELS - 1
+"""A terrain observation's probabilities are the library's terrains plus ``unknown``, at most ``MAX_LABELS``."""
+_WIRE_LABEL = TypeAdapter(Label)
+
+
+def terrain_name_problem(name: str) -> str:
+    """Why ``name`` cannot name a library terrain ('' when it can), said after the name: it must be a
+    wire ``Label`` (the observation messages refuse anything else) and not the reserved ``unknown``."""
+    if name == UNKNOWN:
+        return f"is reserved: {UNKNOWN!r} is the state of surfaces no signature fits"
+    try:
+        _WIRE_LABEL.validate_python(name)
+    except ValidationError as exc:
+        return f"is not a terrain label the robots can send ({exc.errors()[0]['msg']})"
+    return ""
+
+
+def terrain_count_problem(count: int) -> str:
+    """Why a library of ``count`` terrains is too large for the wire ('' when it is not)."""
+    if count <= MAX_TERRAINS:
+        return ""
+    return (f"{count} terrains, at most {MAX_TERRAINS}: every observation carries a probability per terrain "
+            f"plus {UNKNOWN!r}, and the wire takes {MAX_LABELS}")
 
 
 class TorqueLine(Strict):
@@ -78,11 +107,16 @@ class TerrainLibrary(Strict):
         if self.schema_version != SCHEMA_VERSION:
             raise ValueError(f"schema_version {self.schema_version} is not {SCHEMA_VERSION}")
         k = len(self.feature_names)
+        if k == 0:
+            raise ValueError("feature_names is empty: the rich classifier needs its features named")
+        if problem := terrain_count_problem(len(self.terrains)):
+            raise ValueError(f"terrains: {problem}")
         for name, sig in self.terrains.items():
-            if name == "unknown":
-                raise ValueError("'unknown' is reserved for surfaces no signature fits")
+            if problem := terrain_name_problem(name):
+                raise ValueError(f"terrains.{name} {problem}")
             if len(sig.feature_mean) != k:
-                raise ValueError(f"terrains.{name}.feature_mean has {len(sig.feature_mean)} values, feature_names has {k}")
+                raise ValueError(f"terrains.{name}.feature_mean has {len(sig.feature_mean)} values, "
+                                 f"feature_names has {k}")
             if len(sig.feature_cov) != k or any(len(row) != k for row in sig.feature_cov):
                 raise ValueError(f"terrains.{name}.feature_cov must be {k}x{k}")
             problem = _not_a_covariance(np.array(sig.feature_cov, dtype=float))
@@ -112,7 +146,8 @@ class TerrainLibrary(Strict):
 def _not_a_covariance(cov: np.ndarray) -> str:
     """Why ``cov`` cannot be a sample covariance ('' when it can), so the classifier never takes the
     log of a negative density. Positive semi-definite suffices: a terrain calibrated from fewer
-    windows than features has a singular covariance, which the classifier shrinks toward the pooled one.
+    windows than features has a singular covariance, which the classifier shrinks toward the pooled one
+    (or, while that is singular too, toward its diagonal: ``classify.shrinkage_target``).
     """
     scale = float(np.abs(cov).max(initial=0.0))
     if np.any(np.diag(cov) <= 0):

@@ -66,7 +66,8 @@ def test_unknown_wins_exactly_outside_the_mahalanobis_gate():
 
 def test_forward_filter_holds_through_one_ambiguous_window_and_follows_a_real_switch():
     # states a, b, unknown; window 3 is weakly b, windows 6.. are strongly b
-    ll = np.log(np.array([[0.9, 0.05, 0.05]] * 3 + [[0.4, 0.5, 0.1]] + [[0.9, 0.05, 0.05]] * 2 + [[0.01, 0.98, 0.01]] * 3))
+    ll = np.log(np.array([[0.9, 0.05, 0.05]] * 3 + [[0.4, 0.5, 0.1]] + [[0.9, 0.05, 0.05]] * 2
+                         + [[0.01, 0.98, 0.01]] * 3))
     p = switch_probability(np.full(len(ll), 1.0), patch_length_m=5.0)
     post = np.exp(forward_filter(ll, p, np.full(3, -math.log(3))))
     labels = post.argmax(axis=1)

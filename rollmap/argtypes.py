@@ -30,6 +30,8 @@ def _checked(kind: type, accepts: Callable[[float], bool], expected: str) -> Cal
 
 
 positive_float = _checked(float, lambda v: math.isfinite(v) and v > 0, "a finite number > 0")
+finite_float = _checked(float, math.isfinite, "a finite number")
+nonzero_float = _checked(float, lambda v: math.isfinite(v) and v != 0, "a finite number other than 0")
 non_negative_float = _checked(float, lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0")
 positive_int = _checked(int, lambda v: v > 0, "a whole number > 0")
 non_negative_int = _checked(int, lambda v: v >= 0, "a whole number >= 0")

@@ -73,24 +73,26 @@ def _run(args: argparse.Namespace, profile, plan, staging: Path, started: float)
     from services.estimator.library import save_library
 
     look = pe.catalogue_with_lookalike()
-    cal_jobs = pe.straight_jobs(plan, plan.calibration_seed)
-    eval_jobs = pe.straight_jobs(plan, plan.evaluation_seed)
-    look_jobs = [(pe.LOOKALIKE_TERRAIN[0], v, plan.evaluation_seed) for v in plan.speeds_mps]
+    cal_jobs = pe.straight_jobs(plan, "calibration")
+    eval_jobs = pe.straight_jobs(plan, "evaluation")
+    look_jobs = pe.straight_jobs(plan, "lookalike", terrains=(pe.LOOKALIKE_TERRAIN[0],))
     bar = tqdm(total=2 + len(cal_jobs) + len(eval_jobs) + len(look_jobs) + 1, desc="rollmap paper", unit="run")
 
     bar.set_postfix_str("freewheel friction fit")
-    freewheel = pe.run_freewheel(profile, plan, seed=plan.calibration_seed)
+    freewheel = pe.run_freewheel(profile, plan)
     calibrated = pe.with_friction(profile, freewheel.calibrated_friction)
     bar.update()
 
     def job(terrain, speed, seed, **kwargs):
         return (calibrated, terrain, speed, seed, plan.distance_m, kwargs)
 
-    jobs = {("cal", t, v): job(t, v, s) for t, v, s in cal_jobs}
-    jobs |= {("eval", t, v): job(t, v, s, keep_series=(t == "polished_cement" and v == 0.1)) for t, v, s in eval_jobs}
-    jobs |= {("look", t, v): job(t, v, s, catalogue=look) for t, v, s in look_jobs}
-    jobs[("two", "two_surfaces", plan.two_surfaces_speed_mps)] = (
-        calibrated, "polished_cement", plan.two_surfaces_speed_mps, plan.evaluation_seed, 10.0,
+    jobs = {("calibration", t, v): job(t, v, s) for t, v, s in cal_jobs}
+    jobs |= {("evaluation", t, v): job(t, v, s, keep_series=(t == "polished_cement" and v == 0.1))
+             for t, v, s in eval_jobs}
+    jobs |= {("lookalike", t, v): job(t, v, s, catalogue=look) for t, v, s in look_jobs}
+    jobs[("two_surfaces", "two_surfaces", plan.two_surfaces_speed_mps)] = (
+        calibrated, "polished_cement", plan.two_surfaces_speed_mps,
+        plan.run_seed("two_surfaces", "two_surfaces", plan.two_surfaces_speed_mps), 10.0,
         {"world": pe.two_surfaces_world(), "keep_series": True},
     )
     # the longest runs first, so the workers finish together
@@ -110,15 +112,18 @@ def _run(args: argparse.Namespace, profile, plan, staging: Path, started: float)
             bar.update()
 
     bar.set_postfix_str("classification and figures")
-    cal = [results[("cal", t, v)] for t, v, _ in cal_jobs]
-    ev = [results[("eval", t, v)] for t, v, _ in eval_jobs]
-    lookalike = [results[("look", t, v)] for t, v, _ in look_jobs]
-    two = results[("two", "two_surfaces", plan.two_surfaces_speed_mps)]
+    cal = [results[("calibration", t, v)] for t, v, _ in cal_jobs]
+    ev = [results[("evaluation", t, v)] for t, v, _ in eval_jobs]
+    lookalike = [results[("lookalike", t, v)] for t, v, _ in look_jobs]
+    two = results[("two_surfaces", "two_surfaces", plan.two_surfaces_speed_mps)]
     library = pe.build_library(calibrated, cal, f"rollmap paper on the twin, calibration seed {plan.calibration_seed}")
     summary = pe.paper_summary(plan, freewheel, library, ev, lookalike, two)
     figures = pe.write_figures(staging, freewheel, library, ev, two, summary)
     save_library(staging / "library.toml", library)
     (staging / "table1.md").write_text(pe.table1_markdown(summary))
+    summary["run_seeds"] = {"freewheel": plan.run_seed("freewheel"),
+                            **{f"{role} {terrain}@{speed:g}": jobs[(role, terrain, speed)][3]
+                               for role, terrain, speed in sorted(jobs)}}
     summary["figures"] = [p.name for p in figures]
     summary["elapsed_s"] = round(time.monotonic() - started, 1)
     summary["quick"] = bool(args.quick)

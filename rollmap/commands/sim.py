@@ -13,6 +13,8 @@ import json
 import shutil
 from pathlib import Path
 
+from rollmap.argtypes import finite_float, non_negative_int, nonzero_float, positive_float
+
 RUN_FILES = ("log.csv", "log.rmlog", "truth.npz", "run.json")
 """What a run leaves in DIR: all of them go before a new run's files are renamed in."""
 
@@ -27,17 +29,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--profile", type=Path, default=None, help="robot profile TOML (default: the shipped paper_ddr)")
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument("--mission", help="mission TOML file, or the name of a shipped mission (e.g. paper_straight)")
-    what.add_argument("--straight", type=float, metavar="SPEED_MPS", help="a straight run at this cruise speed")
-    what.add_argument("--square", type=float, metavar="SIDE_M", help="a square with sides of this length")
-    p.add_argument("--distance", type=float, default=10.0, help="length of --straight [m] (default 10)")
-    p.add_argument("--speed", type=float, default=0.3, help="cruise speed of --square [m/s] (default 0.3)")
-    p.add_argument("--accel", type=float, default=0.3, help="acceleration of --straight/--square [m/s^2]")
+    what.add_argument("--straight", type=nonzero_float, metavar="SPEED_MPS",
+                      help="a straight run at this cruise speed (negative: backwards)")
+    what.add_argument("--square", type=positive_float, metavar="SIDE_M", help="a square with sides of this length")
+    p.add_argument("--distance", type=positive_float, default=10.0, help="length of --straight [m] (default 10)")
+    p.add_argument("--speed", type=nonzero_float, default=0.3, help="cruise speed of --square [m/s] (default 0.3)")
+    p.add_argument("--accel", type=positive_float, default=0.3, help="acceleration of --straight/--square [m/s^2]")
     p.add_argument("--world", default=None,
                    help="world TOML file, or a terrain name for that terrain everywhere (default: the shipped yard)")
     p.add_argument("--terrains", type=Path, default=None, help="terrain catalogue TOML (default: the shipped one)")
-    p.add_argument("--start", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X_M", "Y_M", "YAW_RAD"),
+    p.add_argument("--start", type=finite_float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X_M", "Y_M", "YAW_RAD"),
                    help="start pose in the map frame")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=non_negative_int, default=0)
     p.add_argument("--freewheel", action="store_true",
                    help="wheels lifted, no ground contact (friction identification)")
     p.add_argument("--format", choices=("csv", "rmlog"), default="csv", help="robot log encoding")
@@ -64,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
         terrains = load_terrains(args.terrains)
         twin = Twin(profile, mission, world=args.world, terrains=terrains, seed=args.seed,
                     start_pose=tuple(args.start), freewheel=args.freewheel)
+        twin.check_step(twin.total_samples)
     except (ProfileError, TwinFileError, ValueError) as exc:
         print(f"rollmap sim: {exc}")
         return 2
@@ -96,6 +100,9 @@ def run(args: argparse.Namespace) -> int:
         publish(staging, args.out, [truth_name, "run.json", log_name], stale=RUN_FILES)
     except OSError as exc:
         return output_error("sim", args.out, exc)
+    except ValueError as exc:  # the plant left the finite numbers (Twin.step)
+        print(f"rollmap sim: {exc}")
+        return 2
     finally:
         shutil.rmtree(staging, ignore_errors=True)  # what an interrupted or failed run staged
     print(json.dumps({k: run_info[k] for k in ("samples", "duration_s", "terrains", "log", "truth")}))

@@ -1,13 +1,18 @@
 """The paper's experiments on the digital twin, as functions that return numbers and arrays.
 
 ``rollmap paper`` is the shell around these (progress bar, worker processes, figures, files).
-Everything is seeded: a plan and its seeds give the same numbers on every run.
+Everything is seeded: a plan and its seeds give the same numbers on every run, and every run
+draws its own noise (``PaperPlan.run_seed``).
+
+A percentage error against a true value of 0 (a twin without viscous friction, say) is NaN,
+null in summary.json: no percentage of zero exists. The friction fit also reports its absolute
+error per term, which is defined for every truth.
 
 - Freewheel (Fig. 8): the wheels lifted, holds of at least two wheel revolutions at several
   speeds in both directions; ``calibration.fit_friction`` on the raw observer output, then the
   RTOB with the fitted friction, whose steady output should be zero.
 - Straights (Fig. 9-12, 14-17, Table 1): 10 m straights at the paper's speeds on each terrain,
-  once with a calibration seed (the terrain library) and once with an evaluation seed (the
+  once from the calibration seed (the terrain library) and once from the evaluation seed (the
   accuracy figures), cut into the classifier's 5 s steady windows.
 - Two surfaces (Fig. 13): a straight from polished cement onto rubber carpet.
 - Unknown surfaces: each terrain left out of the library in turn, plus a look-alike surface
@@ -18,6 +23,7 @@ Everything is seeded: a plan and its seeds give the same numbers on every run.
 from __future__ import annotations
 
 import math
+import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -37,8 +43,16 @@ from services.estimator.twin.world import WORLD_DIR
 PAPER_SPEEDS_MPS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
 PAPER_TERRAINS = ("polished_cement", "tar_road", "rubber_carpet", "gravel", "grass", "sand")
 TABLE1_TERRAINS = ("tar_road", "polished_cement")
+FRICTION_TERMS = ("coulomb_pos_nm", "coulomb_neg_nm", "viscous_nms_per_rad")
 # Not in any library: tar road's C_r with a gravel-like texture (rough, 6 Hz corner).
 LOOKALIKE_TERRAIN = ("rolled_gravel", 0.020, 6.0, 0.25)
+
+
+# What a twin run is for; its index is part of the run's seed (``PaperPlan.run_seed``).
+RUN_ROLES = ("freewheel", "calibration", "evaluation", "lookalike", "two_surfaces")
+SEED_RULE = ("each run's twin seed: numpy SeedSequence(plan seed, spawn_key=(role index in "
+             f"{list(RUN_ROLES)}, crc32 of the terrain name, speed in mm/s)).generate_state(1)[0]; "
+             "plan seed: calibration_seed for freewheel and calibration, evaluation_seed for the rest")
 
 
 @dataclass(frozen=True)
@@ -56,6 +70,19 @@ class PaperPlan:
         """CI plan: three speeds (the 0.1 m/s of Fig. 10-11 among them), shorter straights."""
         return cls(speeds_mps=(0.1, 0.3, 0.6), distance_m=5.0, freewheel_speeds_mps=(0.1, 0.3, 0.6))
 
+    def run_seed(self, role: str, terrain: str = "", speed_mps: float = 0.0) -> int:
+        """The twin seed of one run (``SEED_RULE``): its own noise stream and eccentricity phases.
+
+        Why: the twin draws its noise in sample order from its seed, so runs sharing a seed share
+        one white-noise stream and one pair of phases; every terrain and speed would then carry the
+        same texture realisation and the per-speed figures (Fig. 12's slope, the per-speed
+        cutoffs) would move together. The seed depends only on the run itself (role, terrain,
+        speed), not on ``--jobs``, the order the runs finish in, or which other runs the plan holds.
+        """
+        base = self.calibration_seed if role in ("freewheel", "calibration") else self.evaluation_seed
+        key = (RUN_ROLES.index(role), zlib.crc32(terrain.encode()), int(round(abs(speed_mps) * 1000.0)))
+        return int(np.random.SeedSequence(base, spawn_key=key).generate_state(1, np.uint64)[0])
+
 
 def freewheel_calibration_mission(speeds_mps, wheel_radius_m: float, *, revolutions: float = 2.0,
                                   margin_s: float = 1.5) -> Mission:
@@ -71,12 +98,31 @@ def freewheel_calibration_mission(speeds_mps, wheel_radius_m: float, *, revoluti
 
 
 def moving_average(x: np.ndarray, n: int) -> np.ndarray:
-    """Centred moving average along axis 0 (for plotting noisy per-sample torques)."""
-    kernel = np.ones(n) / n
+    """Centred moving average of ``n`` samples along axis 0 (for plotting noisy per-sample torques).
+
+    Within ``n / 2`` samples of either end the kernel overhangs the data; each output is the mean
+    of the samples the kernel covers there, so a constant stays that constant up to the ends
+    (dividing by ``n`` instead would pull the ends toward zero, to half at the last sample)."""
+    kernel = np.ones(n)
     x = np.asarray(x, dtype=float)
+    covered = np.convolve(np.ones(x.shape[0]), kernel, mode="same")
     if x.ndim == 1:
-        return np.convolve(x, kernel, mode="same")
-    return np.column_stack([np.convolve(x[:, i], kernel, mode="same") for i in range(x.shape[1])])
+        return np.convolve(x, kernel, mode="same") / covered
+    return np.column_stack([np.convolve(x[:, i], kernel, mode="same") / covered for i in range(x.shape[1])])
+
+
+def percent_of(part, whole):
+    """``100 part / |whole|`` elementwise; NaN where ``whole`` is 0, whose percentage does not
+    exist (summary.json writes it as null; see the module docstring)."""
+    part, whole = np.asarray(part, dtype=float), np.asarray(whole, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = np.where(whole != 0.0, 100.0 * part / np.abs(whole), math.nan)
+    return out if out.ndim else float(out)
+
+
+def percent_error(estimate, truth):
+    """Signed error of ``estimate`` in % of ``|truth|``; NaN where the truth is 0 (``percent_of``)."""
+    return percent_of(np.asarray(estimate, dtype=float) - np.asarray(truth, dtype=float), truth)
 
 
 def _decimate(n: int, max_points: int = 4000) -> np.ndarray:
@@ -90,8 +136,9 @@ def _decimate(n: int, max_points: int = 4000) -> np.ndarray:
 class FreewheelResult:
     fits: dict  # wheel -> FrictionFit
     truth: dict  # wheel -> Friction of the twin's plant
-    fit_error_pct: dict  # wheel -> {term: error %}
-    compensated_residual_pct: np.ndarray  # per steady window and wheel: |compensated| / |raw| in %
+    fit_error_pct: dict  # wheel -> {term: error %, NaN for a true term of 0}
+    fit_error_abs: dict  # wheel -> {term: fitted - true, in the term's unit}
+    compensated_residual_pct: np.ndarray  # per steady window and wheel: |compensated| / |raw| in %, NaN if raw is 0
     series: dict  # decimated time series for Fig. 8
 
     @property
@@ -99,29 +146,26 @@ class FreewheelResult:
         return {w: Friction(**fit.as_profile_friction()) for w, fit in self.fits.items()}
 
 
-def run_freewheel(profile: RobotProfile, plan: PaperPlan, seed: int) -> FreewheelResult:
+def run_freewheel(profile: RobotProfile, plan: PaperPlan) -> FreewheelResult:
+    """Fig. 8, on the plan's freewheel seed."""
     mission = freewheel_calibration_mission(plan.freewheel_speeds_mps, profile.body.wheel_radius_m)
-    log, _ = simulate(profile, mission, freewheel=True, seed=seed)
+    log, _ = simulate(profile, mission, freewheel=True, seed=plan.run_seed("freewheel"))
     raw = estimate_log(zero_friction_profile(profile), log)
     fits = {}
     for i, wheel in enumerate(WHEELS):
         speed, torque = freewheel_points(raw.windows, i, gear_ratio=getattr(profile.motor, wheel).gear_ratio,
                                          wheel_radius_m=profile.body.wheel_radius_m)
         fits[wheel] = fit_friction(speed, torque)
-    truth = {w: getattr(profile.twin, f"friction_{w}") for w in WHEELS}
-    errors = {
-        w: {
-            term: 100.0 * (getattr(fits[w], term) - getattr(truth[w], term)) / getattr(truth[w], term)
-            for term in ("coulomb_pos_nm", "coulomb_neg_nm", "viscous_nms_per_rad")
-        }
-        for w in WHEELS
-    }
+    truth = {w: profile.plant_friction(w) for w in WHEELS}
+    errors = {w: {term: percent_error(getattr(fits[w], term), getattr(truth[w], term)) for term in FRICTION_TERMS}
+              for w in WHEELS}
+    abs_errors = {w: {term: float(getattr(fits[w], term) - getattr(truth[w], term)) for term in FRICTION_TERMS}
+                  for w in WHEELS}
     calibrated = with_friction(profile, {w: Friction(**f.as_profile_friction()) for w, f in fits.items()})
     comp = estimate_log(calibrated, log)
-    residual = np.array([
-        [100.0 * abs(getattr(c, w).mean_torque_nm) / abs(getattr(r, w).mean_torque_nm) for w in WHEELS]
-        for c, r in zip(comp.windows, raw.windows)
-    ])
+    # |compensated| in % of |raw| per hold and wheel: NaN for a hold whose raw mean is 0 (no friction)
+    residual = np.abs(percent_of([[getattr(c, w).mean_torque_nm for w in WHEELS] for c in comp.windows],
+                                 [[getattr(r, w).mean_torque_nm for w in WHEELS] for r in raw.windows]))
     idx = _decimate(len(log))
     smooth = round(0.1 / profile.timing.sample_period_s)
     series = {
@@ -129,7 +173,7 @@ def run_freewheel(profile: RobotProfile, plan: PaperPlan, seed: int) -> Freewhee
         "raw_nm": moving_average(raw.signals.rtob_torque_nm, smooth)[idx],
         "compensated_nm": moving_average(comp.signals.rtob_torque_nm, smooth)[idx],
     }
-    return FreewheelResult(fits, truth, errors, residual, series)
+    return FreewheelResult(fits, truth, errors, abs_errors, residual, series)
 
 
 def with_friction(profile: RobotProfile, friction: dict[str, Friction]) -> RobotProfile:
@@ -167,7 +211,7 @@ class StraightRun:
 
     @property
     def rtob_error_pct(self) -> np.ndarray:
-        return 100.0 * np.abs(self.est_mean_nm - self.true_mean_nm) / np.abs(self.true_mean_nm)
+        return np.abs(percent_error(self.est_mean_nm, self.true_mean_nm))
 
     @property
     def box(self) -> dict:
@@ -198,7 +242,8 @@ def run_straight(profile: RobotProfile, terrain: str, speed_mps: float, seed: in
         smooth = round(0.1 / ts)
         series = {
             "time_s": log.time_s[idx], "x_est_m": result.path.x_m[idx], "x_true_m": truth.x_m[idx],
-            "v_est_mps": moving_average(result.path.speed_mps, round(0.05 / ts))[idx], "v_true_mps": truth.speed_mps[idx],
+            "v_est_mps": moving_average(result.path.speed_mps, round(0.05 / ts))[idx],
+            "v_true_mps": truth.speed_mps[idx],
             "torque_smooth_nm": moving_average(result.signals.rolling_torque_nm, smooth)[idx],
             "terrain_left": truth.terrain_left[idx].tolist(),
         }
@@ -215,8 +260,9 @@ def run_straight(profile: RobotProfile, terrain: str, speed_mps: float, seed: in
                        truth.rolling_torque_nm[start:stop].mean(axis=0), series)
 
 
-def straight_jobs(plan: PaperPlan, seed: int, terrains=None) -> list[tuple[str, float, int]]:
-    return [(t, v, seed) for t in (terrains or plan.terrains) for v in plan.speeds_mps]
+def straight_jobs(plan: PaperPlan, role: str, terrains=None) -> list[tuple[str, float, int]]:
+    """``(terrain, speed_mps, seed)`` of every straight of ``role``, each with its own seed."""
+    return [(t, v, plan.run_seed(role, t, v)) for t in (terrains or plan.terrains) for v in plan.speeds_mps]
 
 
 # ----------------------------------------------------------------------------- analysis
@@ -270,7 +316,8 @@ def unknown_report(library: TerrainLibrary, runs: list[StraightRun], lookalike_r
             labels = [c.label for r in runs if r.terrain == terrain
                       for c in classify_windows(r.windows, partial, method=method, smooth=False)]
             per_terrain[terrain] = _rate(sum(label == UNKNOWN for label in labels), len(labels))
-        look = [c.label for r in lookalike_runs for c in classify_windows(r.windows, library, method=method, smooth=False)]
+        look = [c.label for r in lookalike_runs
+                for c in classify_windows(r.windows, library, method=method, smooth=False)]
         out[method] = {
             "left_out_min": min(per_terrain.values()),
             "left_out_mean": float(np.mean(list(per_terrain.values()))),
@@ -299,10 +346,21 @@ def estimated_cutoffs(runs: list[StraightRun]) -> dict[str, dict]:
     return out
 
 
+def _finite(values) -> np.ndarray:
+    """The finite numbers among ``values`` (an iterable of numbers or arrays), flattened: a
+    cutoff that was not found or a percentage against a zero truth is NaN and drops out."""
+    v = np.concatenate([np.ravel(np.asarray(x, dtype=float)) for x in values] or [np.empty(0)])
+    return v[np.isfinite(v)]
+
+
 def _median_finite(values) -> float:
-    v = np.asarray(values, dtype=float)
-    v = v[np.isfinite(v)]
+    v = _finite(values)
     return float(np.median(v)) if v.size else math.nan
+
+
+def _max_finite(values) -> float:
+    v = _finite(values)
+    return float(v.max()) if v.size else math.nan
 
 
 def straight_job(job: tuple) -> StraightRun:
@@ -332,38 +390,38 @@ def paper_summary(plan: PaperPlan, freewheel: FreewheelResult, library: TerrainL
     cutoff_hz = {}
     for terrain, est in cutoffs.items():
         configured = float(catalogue.corner_hz[catalogue.index(terrain)])
-        cutoff_hz[terrain] = {"configured": configured, **est,
-                              "error_pct": 100.0 * (est["estimated"] - configured) / configured}
+        cutoff_hz[terrain] = {"configured": configured, **est, "error_pct": percent_error(est["estimated"], configured)}
     cr = {}
     for terrain, sig in library.terrains.items():
         configured = float(catalogue.cr[catalogue.index(terrain)])
         eval_cr = [w.cr for r in runs if r.terrain == terrain for w in r.windows]
         cr[terrain] = {"configured": configured, "estimated": float(np.mean(eval_cr)),
-                       "std": float(np.std(eval_cr)),
-                       "error_pct": 100.0 * (float(np.mean(eval_cr)) - configured) / configured}
+                       "std": float(np.std(eval_cr)), "error_pct": percent_error(np.mean(eval_cr), configured)}
     classification = classification_report(library, runs)
     unknown = unknown_report(library, runs, lookalike)
     speeds, means = _mean_torque_by_speed(runs, "polished_cement")
     line = fit_line(speeds, means) if speeds.size >= 2 else None
     two_classes = classify_windows(two.windows, library, smooth=True)
     two_truth = [_terrain_under(two, w) for w in two.windows]
-    fit_errors = [abs(v) for errs in freewheel.fit_error_pct.values() for v in errs.values()]
     return {
         "plan": {"speeds_mps": list(plan.speeds_mps), "terrains": list(plan.terrains), "distance_m": plan.distance_m,
                  "calibration_seed": plan.calibration_seed, "evaluation_seed": plan.evaluation_seed,
-                 "window_s": 5.0},
-        "rtob_error_pct_max": float(max(r.rtob_error_pct.max() for r in runs)),
-        "rtob_error_pct": {f"{r.terrain}@{r.speed_mps:g}": float(r.rtob_error_pct.max()) for r in runs},
-        "freewheel_residual_pct_max": float(freewheel.compensated_residual_pct.max()),
+                 "seed_rule": SEED_RULE, "window_s": 5.0},
+        "percent_of_zero": "a percentage error against a true value of 0 is null; maxima skip it",
+        "rtob_error_pct_max": _max_finite(r.rtob_error_pct for r in runs),
+        "rtob_error_pct": {f"{r.terrain}@{r.speed_mps:g}": _max_finite(r.rtob_error_pct) for r in runs},
+        "freewheel_residual_pct_max": _max_finite([freewheel.compensated_residual_pct]),
         "friction_fit": {
             "fitted": {w: f.as_profile_friction() for w, f in freewheel.fits.items()},
             "twin_truth": {w: f.model_dump() for w, f in freewheel.truth.items()},
             "error_pct": freewheel.fit_error_pct,
-            "error_pct_max": max(fit_errors),
+            "error_abs": freewheel.fit_error_abs,
+            "error_pct_max": _max_finite(abs(v) for errs in freewheel.fit_error_pct.values() for v in errs.values()),
             "fit_residual_pct_max": float(max(np.abs(f.residual_pct).max() for f in freewheel.fits.values())),
         },
         "cutoff_hz": cutoff_hz,
-        "table1_error_pct_max": max(abs(cutoff_hz[t]["error_pct"]) for t in TABLE1_TERRAINS if t in cutoff_hz),
+        "table1_error_pct_max": _max_finite(abs(cutoff_hz[t]["error_pct"]) for t in TABLE1_TERRAINS
+                                            if t in cutoff_hz),
         "cr": cr,
         "line_fit_polished_cement": None if line is None else {
             "slope_nm_per_mps": line.slope, "intercept_nm": line.intercept, "r_squared": line.r_squared,
@@ -400,7 +458,8 @@ def table1_markdown(summary: dict) -> str:
             continue
         row = summary["cutoff_hz"][terrain]
         lines.append(f"| {terrain} | {row['configured']:.2f} | {row['estimated']:.2f} | {row['error_pct']:+.1f} |")
-    return "Table 1: 3 dB cutoff per surface (whole steady straights, duration-weighted over the speeds)\n\n" + "\n".join(lines) + "\n"
+    title = "Table 1: 3 dB cutoff per surface (whole steady straights, duration-weighted over the speeds)"
+    return title + "\n\n" + "\n".join(lines) + "\n"
 
 
 def write_figures(out_dir, freewheel: FreewheelResult, library: TerrainLibrary, runs: list[StraightRun],
@@ -437,7 +496,7 @@ def write_figures(out_dir, freewheel: FreewheelResult, library: TerrainLibrary, 
         row = summary["cutoff_hz"][terrain]
         paths.append(pf.fig_spectrum(out / f"fig{number}_spectrum_{terrain}.png", r.whole.spectrum_freq_hz,
                                      r.whole.spectrum_psd,
-                                     row["configured"], row["estimated"],
+                                     row["configured"], r.whole.cutoff_hz, row["estimated"],
                                      f"Fig. {number}: spectrum of the RTOB output on {terrain.replace('_', ' ')}, "
                                      f"{mid_speed:g} m/s"))
     return paths

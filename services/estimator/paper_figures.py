@@ -142,14 +142,23 @@ def fig15_boxplots(path: Path, stats: Mapping[str, dict]) -> Path:
 
 
 def fig_spectrum(
-    path: Path, freq_hz: np.ndarray, psd: np.ndarray, configured_hz: float, estimated_hz: float, title: str
+    path: Path, freq_hz: np.ndarray, psd: np.ndarray, configured_hz: float, own_cutoff_hz: float,
+    table1_hz: float, title: str,
 ) -> Path:
-    """Fig. 16/17: spectrum of the RTOB output with the 3 dB cutoff."""
+    """Fig. 16/17: spectrum of the RTOB output of one straight with that spectrum's own fitted 3 dB
+    cutoff (``own_cutoff_hz``, not drawn if none was found) and, as a separate line, Table 1's
+    estimate for the terrain (``table1_hz``, averaged over all the speeds' straights); a cutoff
+    that was not found (NaN) is left out."""
     fig, ax = plt.subplots(figsize=(7, 4))
     keep = freq_hz > 0
     ax.loglog(freq_hz[keep], psd[keep], color="tab:blue", lw=1)
-    ax.axvline(configured_hz, color="0.5", ls="--", label=f"twin corner {configured_hz:.2f} Hz")
-    ax.axvline(estimated_hz, color="tab:red", label=f"estimated 3 dB cutoff {estimated_hz:.2f} Hz")
+    for hz, label, colour, style in (
+        (configured_hz, "twin corner", "0.5", "--"),
+        (own_cutoff_hz, "3 dB cutoff of this spectrum", "tab:red", "-"),
+        (table1_hz, "Table 1 estimate (all speeds)", "tab:green", ":"),
+    ):
+        if np.isfinite(hz):
+            ax.axvline(hz, color=colour, ls=style, label=f"{label} {hz:.2f} Hz")
     ax.set_xlabel("frequency [Hz]")
     ax.set_ylabel("PSD [N^2 m^2 / Hz]")
     ax.set_title(title)

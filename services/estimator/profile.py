@@ -71,10 +71,12 @@ class Twin(_Strict):
 
     An error fraction of -1 or less would make the plant's torque constant or rotor inertia zero
     or negative (the twin would then drive nowhere, or backwards), so it is refused here.
+    A friction key left out means the plant's friction is the nominal ``[friction]`` (the section
+    lists departures from nominal; see ``RobotProfile.plant_friction``), not a frictionless motor.
     """
 
-    friction_left: Friction = Friction()
-    friction_right: Friction = Friction()
+    friction_left: Friction | None = None
+    friction_right: Friction | None = None
     torque_constant_error_frac: float = Field(default=0.0, gt=-1)
     rotor_inertia_error_frac: float = Field(default=0.0, gt=-1)
     current_lag_time_constant_s: float = Field(default=0.0004, ge=0)
@@ -114,6 +116,12 @@ class RobotProfile(_Strict):
 
     def normal_load_n(self, wheel: str) -> float:
         return getattr(self.body, f"normal_load_{wheel}_n")
+
+    def plant_friction(self, wheel: str) -> Friction:
+        """The twin plant's true friction of ``wheel``: ``[twin] friction_<wheel>`` if given, else
+        the nominal ``[friction]`` (a robot without a ``[twin]`` section is its nominal self)."""
+        given = getattr(self.twin, f"friction_{wheel}") if self.twin is not None else None
+        return given if given is not None else getattr(self.friction, wheel)
 
 
 class ProfileError(DataFileError):

@@ -11,6 +11,8 @@ from pathlib import Path
 import pytest
 from PIL import Image
 
+from services.estimator.paper_experiments import PaperPlan
+
 FIGURES = (
     "fig08_freewheel", "fig09_position", "fig10_velocity", "fig11_rtob_cement", "fig12_line_fit",
     "fig13_two_surfaces", "fig14_means", "fig15_boxplots", "fig16_spectrum_polished_cement",
@@ -60,3 +62,16 @@ def test_summary_meets_the_acceptance_figures(paper_dir):
         assert abs(row["error_pct"]) < 5.0, terrain
     assert (paper_dir / "table1.md").read_text().count("|") > 20
     assert s["two_surfaces"]["accuracy_away_from_boundary"] >= 0.9
+
+
+def test_every_run_draws_its_own_noise(paper_dir):
+    """Every twin run of the plan has its own seed (one seed per role made every terrain and
+    speed share one noise stream), and it is the plan's ``run_seed`` of that run."""
+    seeds = json.loads((paper_dir / "summary.json").read_text())["run_seeds"]
+    assert len(seeds) == 1 + 2 * 6 * 3 + 3 + 1 and len(set(seeds.values())) == len(seeds)
+    plan = PaperPlan.quick()
+    assert seeds.pop("freewheel") == plan.run_seed("freewheel")
+    for key, seed in seeds.items():
+        role, run = key.split(" ")
+        terrain, speed = run.split("@")
+        assert seed == plan.run_seed(role, terrain, float(speed)), key

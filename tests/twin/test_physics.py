@@ -9,7 +9,7 @@ import pytest
 from numba import njit
 from scipy import optimize, signal
 
-from services.estimator.profile import WHEELS, load_profile
+from services.estimator.profile import DEFAULT_PROFILE, WHEELS, load_profile
 from services.estimator.twin import (
     Mission, Segment, TerrainCatalogue, Twin, freewheel_mission, load_terrains, simulate, straight_mission,
 )
@@ -23,7 +23,7 @@ FS = 1.0 / TS
 
 
 def _friction_nm(motor_speed_radps: np.ndarray, wheel: str) -> np.ndarray:
-    f = getattr(PROFILE.twin, f"friction_{wheel}")
+    f = PROFILE.plant_friction(wheel)
     return np.array(
         [friction_torque_nm(w, f.coulomb_pos_nm, f.coulomb_neg_nm, f.viscous_nms_per_rad) for w in motor_speed_radps]
     )
@@ -213,3 +213,27 @@ def test_yaw_follows_the_wheel_angles():
     assert math.degrees(truth.yaw_rad[-1]) == pytest.approx(120.0, abs=1.0)
     radius = np.hypot(truth.x_m[-1], truth.y_m[-1] - 1.5)
     assert radius == pytest.approx(1.5, abs=0.02)
+
+
+def test_a_twin_section_without_friction_keys_has_the_nominal_friction(tmp_path):
+    """[twin] lists how the plant departs from nominal: an omitted friction key is the nominal
+    [friction], not a frictionless motor. At cruise the drive torque net of the true rolling
+    torque is then n tau_f(n w) with the nominal terms (with no plant friction it was ~0)."""
+    path = tmp_path / "lag_only.toml"
+    nominal_part = DEFAULT_PROFILE.read_text().split("\n[twin]\n")[0]
+    path.write_text(nominal_part + "\n[twin]\ncurrent_lag_time_constant_s = 0.0004\n")
+    profile = load_profile(path)
+    log, truth = simulate(profile, straight_mission(0.2, 3.0), world="polished_cement",
+                          terrains=_without_texture(CATALOGUE))
+    first, last = _cruise(truth, 0.2)
+    for i, wheel in enumerate(WHEELS):
+        nominal = getattr(profile.friction, wheel)
+        assert profile.plant_friction(wheel) == nominal
+        window = _whole_revolutions(truth.wheel_angle_rad[:, i], first, last)
+        motor = getattr(profile.motor, wheel)
+        n = motor.gear_ratio
+        net = np.mean(motor.torque_constant_nm_per_a * n * log.current_ref_a[window, i]
+                      - truth.rolling_torque_nm[window, i])
+        w_m = n * np.mean(truth.wheel_speed_radps[window, i])
+        expected = n * (nominal.coulomb_pos_nm + nominal.viscous_nms_per_rad * w_m)
+        assert net == pytest.approx(expected, rel=0.02)

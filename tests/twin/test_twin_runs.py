@@ -16,6 +16,8 @@ from services.estimator.twin import (
     GroundTruth, Mission, Segment, Twin, TwinFileError, load_mission, load_terrains, load_world, simulate,
     square_mission, straight_mission,
 )
+from services.estimator.twin.terrain import DEFAULT_TERRAINS
+from services.estimator.twin.twin import MAX_STEP_SAMPLES
 from services.estimator.twin.world import WORLD_DIR
 
 PROFILE = load_profile()
@@ -216,3 +218,60 @@ def test_cli_sim_csv_freewheel_and_bad_input(tmp_path, capsys):
     assert main(["sim", "--straight", "0.1", "--world", "lava", "--out", str(tmp_path / "x")]) == 2
     assert "neither a world file nor a terrain name" in capsys.readouterr().out
     assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize(
+    ("argv", "option", "expected"),
+    [
+        (["--square", "-2"], "--square", "a finite number > 0, got '-2'"),
+        (["--straight", "0"], "--straight", "a finite number other than 0, got '0'"),
+        (["--straight", "0.3", "--accel", "-1"], "--accel", "a finite number > 0, got '-1'"),
+        (["--straight", "0.3", "--distance", "0"], "--distance", "a finite number > 0, got '0'"),
+        (["--square", "2", "--speed", "inf"], "--speed", "a finite number other than 0, got 'inf'"),
+        (["--straight", "0.3", "--start", "0", "nan", "0"], "--start", "a finite number, got 'nan'"),
+        (["--straight", "0.3", "--seed", "-1"], "--seed", "a whole number >= 0, got '-1'"),
+    ],
+)
+def test_cli_sim_bad_number_names_the_option(tmp_path, capsys, argv, option, expected):
+    """One line naming the option (argparse's, exit 2), not a pydantic dump of a Segment's fields."""
+    with pytest.raises(SystemExit) as exc:
+        main(["sim", *argv, "--out", str(tmp_path / "x")])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == f"rollmap sim: error: argument {option}: must be {expected}"
+    assert not any("validation error" in line for line in err)
+    assert not (tmp_path / "x").exists()
+
+
+def test_cli_sim_refuses_a_mission_beyond_the_sample_bound_before_simulating(tmp_path, capsys):
+    """A pause of 1e12 s is 4e15 samples of 500 us: refused with one line, exit 2, at once (it
+    used to allocate them and die of MemoryError). The bound is MAX_STEP_SAMPLES, 2000 s here."""
+    mission = _write(tmp_path, "huge.toml", 'settle_s = 1e12\n[[segment]]\nkind = "pause"\nduration_s = 1e12\n')
+    for argv in (["--mission", str(mission)], ["--straight", "0.3", "--distance", "100000"]):
+        assert main(["sim", *argv, "--out", str(tmp_path / "x")]) == 2
+        out = capsys.readouterr().out.strip().splitlines()
+        assert len(out) == 1 and out[0].startswith("rollmap sim: the mission lasts ")
+        assert f"at most {MAX_STEP_SAMPLES} samples (2000 s)" in out[0]
+        assert not (tmp_path / "x").exists()
+    # just inside the bound the twin is built, and a long mission still runs in chunks
+    ts = PROFILE.timing.sample_period_s
+    inside = Mission(segments=(Segment(kind="pause", duration_s=MAX_STEP_SAMPLES * ts - 2.0),), settle_s=1.0)
+    twin = Twin(PROFILE, inside)
+    assert 0.999 * MAX_STEP_SAMPLES < twin.check_step(10**12) == twin.total_samples <= MAX_STEP_SAMPLES
+    long = Twin(PROFILE, Mission(segments=(Segment(kind="pause", duration_s=1e6),)))
+    with pytest.raises(ValueError, match="at most"):
+        long.step(long.total_samples)
+    assert len(long.step(1000)[0]) == 1000
+
+
+def test_cli_sim_refuses_a_plant_that_leaves_the_finite_numbers(tmp_path, capsys):
+    """texture_rms_frac = 1e300 blows the plant up in its first sample; the log would hold
+    encoder counts of -2**63 (a NaN cast to int64). Refused with one line, exit 2, no log."""
+    catalogue = DEFAULT_TERRAINS.read_text().replace("texture_rms_frac = 0.10", "texture_rms_frac = 1e300", 1)
+    terrains = _write(tmp_path, "terrains.toml", catalogue)
+    code = main(["sim", "--straight", "0.3", "--distance", "0.5", "--world", "polished_cement",
+                 "--terrains", str(terrains), "--out", str(tmp_path / "x")])
+    assert code == 2
+    out = capsys.readouterr().out.strip().splitlines()
+    assert len(out) == 1 and out[0].startswith("rollmap sim: the twin's plant left the finite numbers at t = ")
+    assert not any((tmp_path / "x" / name).exists() for name in ("log.csv", "truth.npz", "run.json"))

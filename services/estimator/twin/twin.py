@@ -32,6 +32,14 @@ from services.estimator.twin.world import World, load_world, uniform_world
 
 DEFAULT_SUBSTEPS = 5
 MAX_SUBSTEP_S = 1e-4  # plant integration step bound (the stiffest term, the smoothed rolling sign, needs < ~1 ms)
+MAX_STEP_SAMPLES = 4_000_000
+"""Most samples one ``step`` returns, so the most one ``simulate`` or ``rollmap sim`` run holds:
+2000 s (33 min) of robot time at the 500 us tick. Why: a step keeps its log, ground truth and
+noise in memory at once, about 0.3 kB a sample (1.2 GB at this bound), and writing or estimating
+the log needs as much again; a longer mission would end in a MemoryError after minutes of work.
+A longer run goes in chunks (``step`` repeatedly, as ``rollmap robot`` does), which has no bound."""
+COUNT_LIMIT = 2.0**63
+"""An encoder count must stay inside int64 (and a plant value finite), or the log is garbage."""
 
 
 def body_mass_matrix(profile: RobotProfile, rotor_inertia_kgm2: tuple[float, float]) -> np.ndarray:
@@ -113,9 +121,6 @@ class Twin:
                               self.terrains.texture_rms_frac)
 
         truth = profile.twin
-        plant_friction = (
-            (truth.friction_left, truth.friction_right) if truth else (profile.friction.left, profile.friction.right)
-        )
         kt_err = truth.torque_constant_error_frac if truth else 0.0
         j_err = truth.rotor_inertia_error_frac if truth else 0.0
         lag_s = truth.current_lag_time_constant_s if truth else 0.0
@@ -133,7 +138,7 @@ class Twin:
         rotor_true, rotor_nominal = [], []
         for i, w in enumerate(WHEELS):
             motor = getattr(profile.motor, w)
-            fr: Friction = plant_friction[i]
+            fr: Friction = profile.plant_friction(w)
             fn: Friction = getattr(profile.friction, w)
             p = self._plant[i]
             p[P_GEAR] = motor.gear_ratio
@@ -170,9 +175,39 @@ class Twin:
     def samples_done(self) -> int:
         return self._next
 
-    def step(self, n_samples: int) -> tuple[RobotLog, GroundTruth]:
-        """Simulate the next ``n_samples`` samples (fewer at the end of the mission)."""
+    def check_step(self, n_samples: int) -> int:
+        """The samples ``step(n_samples)`` would simulate; ValueError, before anything is allocated,
+        if that is more than ``MAX_STEP_SAMPLES``."""
         n = max(0, min(int(n_samples), self.total_samples - self._next))
+        if n > MAX_STEP_SAMPLES:
+            ts = self.sample_period_s
+            raise ValueError(
+                f"the mission lasts {self.mission.duration_s:.6g} s ({n} samples of {ts:g} s); one run simulates "
+                f"at most {MAX_STEP_SAMPLES} samples ({MAX_STEP_SAMPLES * ts:.6g} s): shorten its segments "
+                "(distance_m, duration_s) or settle_s"
+            )
+        return n
+
+    def _check_finite(self, out: dict, time_s: np.ndarray) -> None:
+        """ValueError naming the first sample where the plant left the finite numbers (a non-finite state,
+        or a wheel angle whose encoder count does not fit in int64): a profile or terrain catalogue
+        that drives the plant beyond any physical value must not write a log of garbage counts."""
+        counts_per_wheel_rad = self._plant[:, P_GEAR] * self._plant[:, P_COUNTS_PER_RAD]
+        with np.errstate(invalid="ignore", over="ignore"):
+            bad = ~np.isfinite(np.column_stack([out[k] for k in ("iref", "pose", "roll", "wspeed", "ecc", "current")]))
+            bad = bad.any(axis=1) | ~(np.abs(out["wangle"]) * counts_per_wheel_rad < COUNT_LIMIT).all(axis=1)
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise ValueError(
+                f"the twin's plant left the finite numbers at t = {time_s[k]:.6g} s (sample {self._next + k}): "
+                "the profile's [twin] section or the terrain catalogue (e.g. texture_rms_frac) drives it beyond "
+                "any physical value"
+            )
+
+    def step(self, n_samples: int) -> tuple[RobotLog, GroundTruth]:
+        """Simulate the next ``n_samples`` samples (fewer at the end of the mission); ValueError if
+        that is more than ``MAX_STEP_SAMPLES`` or the plant goes non-finite (``_check_finite``)."""
+        n = self.check_step(n_samples)
         ts = self.sample_period_s
         b = self.profile.body
         time_s = np.arange(self._next, self._next + n, dtype=np.float64) * ts
@@ -194,6 +229,7 @@ class Twin:
             out["iref"], out["counts"], out["pose"], out["terrain"], out["roll"], out["texture"],
             out["wspeed"], out["wangle"], out["ecc"], out["current"],
         )
+        self._check_finite(out, time_s)
         self._next += n
         log = RobotLog(time_s=time_s, current_ref_a=out["iref"], encoder_counts=out["counts"],
                        source=f"twin seed={self.seed}")

@@ -23,6 +23,7 @@ import argparse
 import asyncio
 import json
 import math
+import shutil
 import sys
 import tempfile
 import threading
@@ -240,6 +241,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         for child in reversed(children):
             child.stop()
+        shutil.rmtree(tmp, ignore_errors=True)  # its logs and map
     result = {
         "benchmark": "api_latency",
         "endpoint": "/v1/map/cells",

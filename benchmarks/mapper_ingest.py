@@ -172,6 +172,10 @@ def main() -> int:
     parser.add_argument("--rate", type=float, default=0.0, help=argparse.SUPPRESS)
     parser.add_argument("--raw", nargs=2, metavar=("ENDPOINT", "TOTAL"), help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.publish or args.raw:  # a helper of this benchmark: it ends when the benchmark does
+        from rollmap.supervised import die_with_supervisor
+
+        die_with_supervisor()
     if args.publish:
         endpoint, robots, per_robot, run, release = args.publish
         publish(endpoint, int(robots), int(per_robot), run, args.rate, Path(release))
@@ -200,6 +204,7 @@ def main() -> int:
                 pub = Child(f"pub-raw{rep}", _self("--publish", endpoint, str(args.robots), str(args.per_robot),
                                                    f"raw{rep}", str(tmp / f"release-raw{rep}")),
                             tmp / f"pub-raw{rep}.log").start()
+                children.append(pub)
                 raw.proc.wait(600)
                 (tmp / f"release-raw{rep}").touch()
                 pub.proc.wait(60)
@@ -216,6 +221,7 @@ def main() -> int:
                 ingest_steal, totals_before = StealMeter(), worker_totals(session)
                 pub = Child("pub-map", _self("--publish", endpoint, str(args.robots), str(args.per_robot), "ingest",
                                              str(tmp / "release-map")), tmp / "pub-map.log").start()
+                children.append(pub)
                 applied, done_unix_s = wait_applied(session, total, pub)
                 (tmp / "release-map").touch()
                 pub.proc.wait(60)
@@ -228,6 +234,7 @@ def main() -> int:
                 load = Child("pub-load", _self("--publish", endpoint, str(args.robots), str(per_robot), "load",
                                                str(tmp / "release-load"), "--rate", str(args.latency_rate)),
                              tmp / "pub-load.log").start()
+                children.append(load)
                 while "start_unix_s" not in _json_lines(load.log_path):
                     time.sleep(0.05)
                 probe = observation_publisher(session, "probe")

@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import subprocess
+import shutil
 import sys
 import tempfile
 import threading
@@ -202,6 +203,7 @@ def main() -> int:
             publisher.kill()
         for child in reversed(list(services.values())):
             child.stop(timeout_s=15.0)
+        shutil.rmtree(tmp, ignore_errors=True)  # its logs, map and every credential
 
     last_seq = {r["robot_id"]: r["last_seq"].get(RUN_ID, -1) for r in (stats or {}).get("robots", [])}
     sent = result["sent"]

@@ -8,7 +8,8 @@ runs (MIXED) are scored on how well transitions are found along the path, and ea
 a second time with their labelled stretches added to every fold's training set (``..._with_stretches``;
 same test windows). With ``--json`` the last line printed is one JSON object with the whole report,
 including ``accuracy_published_protocol`` and ``accuracy_grouped_by_run`` (per window), their
-``..._per_partition`` and ``..._with_stretches`` counterparts.
+``..._per_partition`` and ``..._with_stretches`` counterparts; a figure that is undefined (a rate
+over nothing) is null. Runs too short to evaluate are named on stderr and in ``skipped_runs``.
 """
 
 from __future__ import annotations
@@ -34,6 +35,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     evaluate.set_defaults(func=run)
 
 
+def _rate(value: float | None, digits: int = 3, scale: float = 1.0, unit: str = "") -> str:
+    """A reported rate, or "n/a" where it is undefined (None in the report)."""
+    return "n/a" if value is None else f"{scale * value:.{digits}f}{unit}"
+
+
+def _skipped(skipped: dict) -> str:
+    return f"{skipped['run']} ({skipped['source']}): {skipped['reason']}"
+
+
 def _summary(report: dict) -> str:
     lines = [f"dataset {report['dataset']}: {len(report['terrains'])} terrains, classifier {report['classifier']}"]
     for name, result in report["protocols"].items():
@@ -43,16 +53,22 @@ def _summary(report: dict) -> str:
             f" {result['n_folds']} folds"
         )
         for label, stats in result["per_class"].items():
-            lines.append(f"    {label:12s} precision {stats['precision']:.3f} recall {stats['recall']:.3f} (n={stats['support']})")
+            lines.append(
+                f"    {label:12s} precision {_rate(stats['precision'])} recall {_rate(stats['recall'])}"
+                f" (n={stats['support']})"
+            )
     for mixed in report["mixed"]:
         lines.append(
-            f"  {mixed['run']}: decoded accuracy {100 * mixed['accuracy_decoded']:.1f} %,"
+            f"  {mixed['run']}: decoded accuracy {_rate(mixed['accuracy_decoded'], 1, 100, ' %')},"
             f" transitions found {mixed['transitions_found']}/{mixed['n_true_transitions']}"
-            f" within {mixed['transition_tolerance_m']} m, {mixed['n_predicted_transitions']} predicted"
-            f" (precision {mixed['transition_precision']:.2f}, recall {mixed['transition_recall']:.2f})"
+            f" within {mixed['transition_tolerance_m']} m, {mixed['n_predicted_transitions']} predicted,"
+            f" {mixed['n_unjudged_predictions']} in unlabelled stretches"
+            f" (precision {_rate(mixed['transition_precision'], 2)}, recall {_rate(mixed['transition_recall'], 2)})"
         )
     for message in report["rejected_files"]:
         lines.append(f"  rejected: {message}")
+    for skipped in report["skipped_runs"]:
+        lines.append(f"  skipped: {_skipped(skipped)}")
     return "\n".join(lines)
 
 
@@ -89,5 +105,8 @@ def run(args: argparse.Namespace) -> int:
         except ValueError as exc:
             print(f"rollmap dataset evaluate: {exc}", file=sys.stderr)
             return 2
-    print(_summary(report) if not args.json else json.dumps(report))
+    for skipped in report["skipped_runs"]:
+        print(f"rollmap dataset evaluate: skipped {_skipped(skipped)}", file=sys.stderr)
+    # allow_nan=False: NaN is not JSON; an undefined figure is None (null), never NaN.
+    print(_summary(report) if not args.json else json.dumps(report, allow_nan=False))
     return 0

@@ -27,7 +27,8 @@ def test_metrics_come_from_the_confusion_matrix():
     assert m["accuracy"] == pytest.approx(4 / 6)
     assert m["per_class"]["a"] == {"precision": pytest.approx(2 / 3), "recall": pytest.approx(2 / 3), "support": 3}
     assert m["per_class"]["b"]["precision"] == pytest.approx(2 / 3) and m["per_class"]["b"]["recall"] == 1.0
-    assert m["per_class"]["c"] == {"precision": 0.0, "recall": 0.0, "support": 1}
+    assert m["per_class"]["c"] == {"precision": None, "recall": 0.0, "support": 1}  # never predicted: undefined
+    assert classification_metrics(truth[:0], pred[:0], ["a"])["accuracy"] is None
 
 
 def test_a_partition_sample_is_every_window_inside_it():
@@ -81,6 +82,64 @@ def test_progress_counts_the_folds_that_run(tmp_path):
     assert [total for _, total in steps] == [11] * 11
     assert [result["n_folds"] for result in report["protocols"].values()] == [3, 3, 2, 2]
     assert steps[-1][0] == "mixed run MIXED/pro_00"
+
+
+def _two_terrains(root: Path, n_rows: int = 70) -> None:
+    for terrain in ("ICE", "SNOW"):
+        for run in ("pro_00", "pro_01"):
+            write_csv(root / terrain / f"{run}.csv", HEADER, wheel_rows(n_rows))
+
+
+def _evaluate_json(root: Path, capsys) -> tuple[dict, str]:
+    """``rollmap dataset evaluate ROOT --json`` (published, 2 folds): the report, parsed strictly
+    (a NaN or Infinity is not JSON), and stderr."""
+    code = main(["dataset", "evaluate", str(root), "--protocol", "published", "--folds", "2", "--json"])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+
+    def not_json(constant: str):
+        raise AssertionError(f"{constant} in the --json report")
+
+    return json.loads(out.strip().splitlines()[-1], parse_constant=not_json), err
+
+
+def test_runs_shorter_than_a_partition_are_named_not_dropped_silently(tmp_path, capsys):
+    """30 samples at 6.5 Hz are 4.6 s, short of one 5 s partition (32 samples): a whole terrain of
+    such runs would vanish from the evaluation, so each is named on stderr and in the report."""
+    _two_terrains(tmp_path)
+    for run in ("pro_00", "pro_01"):
+        write_csv(tmp_path / "ASPHALT" / f"{run}.csv", HEADER, wheel_rows(30))
+    report, err = _evaluate_json(tmp_path, capsys)
+    assert report["terrains"] == ["ICE", "SNOW"]
+    reason = "30 samples, shorter than one 5.0 s partition (32 samples)"
+    skipped = [(s["run"], s["reason"]) for s in report["skipped_runs"]]
+    assert skipped == [("ASPHALT/pro_00", reason), ("ASPHALT/pro_01", reason)]
+    assert f"skipped ASPHALT/pro_00 ({tmp_path / 'ASPHALT' / 'pro_00.csv'}): {reason}" in err
+
+
+def test_a_mixed_run_shorter_than_a_window_is_skipped_and_the_protocols_still_run(tmp_path, capsys):
+    _two_terrains(tmp_path)
+    write_csv(tmp_path / "MIXED" / "pro_00.csv", HEADER + ",terrain", [f"{row},SNOW" for row in wheel_rows(8)])
+    report, err = _evaluate_json(tmp_path, capsys)
+    assert report["mixed"] == [] and report["protocols"]["published"]["n_windows"] > 0
+    (skipped,) = report["skipped_runs"]
+    assert skipped["run"] == "MIXED/pro_00"
+    assert skipped["reason"] == "8 samples, shorter than one 1.7 s window (11 samples)"
+    assert "skipped MIXED/pro_00" in err
+
+
+def test_a_mixed_run_without_labelled_rows_reports_null_not_nan_or_zero(tmp_path, capsys):
+    """No labelled row: no accuracy to measure and no true transition to recall, so those are null;
+    and with no label no predicted change can be judged."""
+    _two_terrains(tmp_path)
+    write_csv(tmp_path / "MIXED" / "pro_00.csv", HEADER + ",terrain", [f"{row}," for row in wheel_rows(60)])
+    report, _ = _evaluate_json(tmp_path, capsys)
+    (mixed,) = report["mixed"]
+    assert mixed["n_labelled_samples"] == 0 and mixed["n_true_transitions"] == 0
+    assert mixed["accuracy_decoded"] is None and mixed["accuracy_raw_windows"] is None
+    assert mixed["transition_recall"] is None and mixed["transition_precision"] is None
+    assert mixed["n_unjudged_predictions"] == mixed["n_predicted_transitions"]
+    assert all(entry["accuracy"] is None and entry["transition_recall"] is None for entry in mixed["switch_cost_sweep"])
 
 
 @pytest.mark.skipif(not DATA.is_dir(), reason=f"BorealTC data not found at {DATA} (set ROLLMAP_BOREALTC)")

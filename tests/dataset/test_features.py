@@ -7,7 +7,7 @@ import pytest
 
 from services.estimator.dataset.features import (
     feature_names,
-    inertia_matrix_kg,
+    inertia_matrix_kgm2,
     run_window_features,
     wheel_signals,
 )
@@ -54,18 +54,27 @@ def test_reversing_keeps_the_resistance_positive():
 
 
 def test_inertial_term_removes_the_acceleration_torque():
-    """Accelerating at a with a current that also pays M_theta R^2 theta_dd: rolling torque stays."""
-    n = 30
+    """Accelerating straight at 0.3 m/s^2 on C_r = 0.05: the current pays the rolling torque, the body
+    and wheels' M_theta R^2 theta_dd (eq. (19)-(20)) and the rotors' n^2 J_m theta_dd, all through
+    K_t n eta (the rotor sits before the gear). The features give back the rolling torque and C_r."""
+    n = 40
     accel_mps2 = 0.3
+    cr_true = 0.05
     speed = np.repeat((0.1 + accel_mps2 * PERIOD_S * np.arange(n))[:, None], 2, axis=1)
-    m_theta = inertia_matrix_kg(PROFILE)
-    inertial_nm = m_theta.sum(axis=1)[0] * 0.13 * accel_mps2  # both sides accelerate alike (eq. (19))
-    assert inertial_nm == pytest.approx((70 / 2 + 0.06 / 0.13**2) * 0.13 * accel_mps2)
-    rolling_nm = 8.0
-    current = np.full((n, 2), (rolling_nm + inertial_nm) / TORQUE_PER_A + 0.59)
+    theta_dd = accel_mps2 / 0.13
+    body_nm = (70 / 2 + 0.06 / 0.13**2) * 0.13**2 * theta_dd  # both sides alike: M/2 + J_w / R^2 per side
+    rotor_nm = 0.7 * 78.71**2 * 1.2e-4 * theta_dd  # eta n^2 J_m, wheel side
+    rolling_nm = cr_true * 0.13 * PROFILE.body.normal_load_left_n  # eq. (5)-(6)
+    assert (rolling_nm, body_nm, rotor_nm) == pytest.approx((2.232, 1.503, 1.201), abs=1e-3)
+    inertia = inertia_matrix_kgm2(PROFILE, MAPPING.current.gear_efficiency)
+    yaw_kgm2 = 2 * 8.3 * 0.13**2 / 0.55**2  # the diagonal minus the coupling: 2 J R^2 / W^2, J_w, the rotor
+    assert inertia[0, 0] - inertia[0, 1] == pytest.approx(yaw_kgm2 + 0.06 + 0.7 * 78.71**2 * 1.2e-4)
+    current = np.full((n, 2), (rolling_nm + body_nm + rotor_nm) / TORQUE_PER_A + 0.59)
     signals = wheel_signals(_run(current, speed), PROFILE, MAPPING.current, PERIOD_S)
-    np.testing.assert_allclose(signals.inertial_torque_nm, inertial_nm, rtol=1e-9)
+    np.testing.assert_allclose(signals.inertial_torque_nm, body_nm + rotor_nm, rtol=1e-9)
     np.testing.assert_allclose(signals.rolling_torque_nm, rolling_nm, rtol=1e-9)
+    row = dict(zip(feature_names(11, PERIOD_S), run_window_features(signals, 11)[5]))
+    assert row["cr_straight"] == pytest.approx(cr_true, rel=1e-9)
 
 
 def test_turning_is_measured_and_excluded_from_straight_cr():

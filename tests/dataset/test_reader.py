@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import gzip
+
 import numpy as np
 import pytest
 
@@ -142,3 +144,33 @@ def test_max_runs_per_terrain_keeps_the_first_runs_and_refuses_counts_below_one(
         load_dataset(tmp_path, load_mapping(), max_runs_per_terrain=-1)  # [:-1] would drop only the last file
     assert "argument --max-runs-per-terrain: must be a whole number > 0, got '-1'" in parse_error(
         ["dataset", "evaluate", str(tmp_path), "--max-runs-per-terrain", "-1"])
+
+
+def test_files_that_are_not_utf8_text_are_rejected_by_line_and_the_others_load(tmp_path):
+    """A gzip or a Latin-1 export is one rejected file naming the line of its first undecodable byte."""
+    good = "\n".join([HEADER, *wheel_rows(40)]) + "\n"
+    write_csv(tmp_path / "SNOW" / "pro_00.csv", HEADER, wheel_rows(40))
+    (tmp_path / "ICE").mkdir()
+    (tmp_path / "ICE" / "pro_00.csv").write_bytes(gzip.compress(good.encode()))
+    latin1 = good.replace("0.31\n", "0.31 \xe9\n", 3).replace(" \xe9", "", 2)  # only the third row's é stays
+    (tmp_path / "ICE" / "pro_01.csv").write_bytes(latin1.encode("latin-1"))
+    dataset = load_dataset(tmp_path, load_mapping())
+    assert [r.run_id for r in dataset.runs] == ["SNOW/pro_00"]
+    gz, lat = dataset.rejected
+    assert "ICE/pro_00.csv: line 1: not UTF-8 text (byte 0x8b at offset 1, gzip-compressed" in gz
+    assert "ICE/pro_01.csv: line 4: not UTF-8 text (byte 0xe9" in lat
+
+
+def test_a_field_beyond_the_csv_limit_is_rejected_with_its_line(tmp_path):
+    rows = wheel_rows(10)
+    rows[3] = f'{3 * PERIOD_S!r},1,1,"{"1" * 200_000}",1'
+    with pytest.raises(DatasetFormatError, match=r"pro_00.csv: line 5: not a CSV row \(field larger than"):
+        read_wheel_csv(write_csv(tmp_path / "pro_00.csv", HEADER, rows), load_mapping())
+
+
+def test_a_utf8_byte_order_mark_is_not_part_of_the_first_column_name(tmp_path):
+    path = tmp_path / "pro_00.csv"
+    path.write_text("\n".join([HEADER, *wheel_rows(20)]) + "\n", encoding="utf-8-sig")
+    assert path.read_bytes().startswith(b"\xef\xbb\xbftime,")
+    run = read_wheel_csv(path, load_mapping())
+    assert run.n_samples == 20 and run.time_s[1] == pytest.approx(PERIOD_S)

@@ -41,7 +41,28 @@ def test_transitions_match_within_the_tolerance_and_into_the_same_terrain():
         {"to": "ASPHALT", "distance_m": 56.0},  # right terrain, 6 m off: outside 5 m
         {"to": "SNOW", "distance_m": 90.0},
     ]
-    scores = match_transitions(true, predicted, 5.0)
+    labelled_m = np.arange(0.0, 100.0, 1.0)  # every metre of the path labelled: every prediction judged
+    scores = match_transitions(true, predicted, 5.0, labelled_m)
     assert scores["transitions_found"] == 1 and scores["n_predicted_transitions"] == 4
     assert scores["transition_recall"] == 0.5 and scores["transition_precision"] == 0.25
+    assert scores["n_unjudged_predictions"] == 0
     assert scores["transition_median_error_m"] == pytest.approx(2.0)
+
+
+def test_predictions_deep_in_unlabelled_stretches_are_not_judged():
+    """Labels cover 0-20 m and 60-100 m; the labelled change into ASPHALT sits mid-gap at 40 m.
+    A prediction at 40 m matches it though 20 m from any label; 23 m is within 5 m of the label at
+    20 m, a false positive; 35 m is 15 m from any label, not judged. Precision 1 / 2, not 1 / 3."""
+    labelled_m = np.concatenate([np.arange(0.0, 20.5, 0.5), np.arange(60.0, 100.5, 0.5)])
+    true = [{"to": "ASPHALT", "distance_m": 40.0}]
+    predicted = [
+        {"to": "SNOW", "distance_m": 23.0},
+        {"to": "FLOORING", "distance_m": 35.0},
+        {"to": "ASPHALT", "distance_m": 40.0},
+    ]
+    scores = match_transitions(true, predicted, 5.0, labelled_m)
+    assert scores["transitions_found"] == 1 and scores["transition_recall"] == 1.0
+    assert scores["n_unjudged_predictions"] == 1 and scores["transition_precision"] == 0.5
+    nothing = match_transitions([], predicted, 5.0, np.empty(0))
+    assert nothing["transition_recall"] is None and nothing["transition_precision"] is None
+    assert nothing["n_unjudged_predictions"] == 3

@@ -6,20 +6,25 @@ published protocol while fitting 3-4x faster on two shared cores, needs no featu
 takes the NaN a window gives for an undefined feature (``cr_straight`` in a turning window).
 
 On BorealTC, wheel service only, every 1.7 s window classified from its own 11 samples (6.5 Hz),
-features of ``features.py``: 90.7 % per window under the published protocol (95.1 % per 5 s
-partition), 74.2 % per window grouped by run. The authors' 93.96 % uses the IMU as well.
+features of ``features.py``: 90.7 % per window under the published protocol (95.0 % per 5 s
+partition), 73.6 % per window grouped by run (78.5 % per partition); seed 0, seeds 1 and 2 give
+91.0 / 90.3 % published and 75.5 / 72.8 % grouped. The authors' 93.96 % uses the IMU as well.
 
 More data from another day helps where more windows of the same runs did not: training each fold
 also on the MIXED run's labelled stretches (2,902 windows: 1,620 ASPHALT, 1,089 SNOW, 193
 FLOORING; a separate recording, no 20-sample stretch in common with any test run but standstill)
-gives 91.65 % published (seeds 0, 1, 2: 91.65, 91.73, 91.52 against 90.69, 90.94, 90.27; ASPHALT
-recall 79 -> 86 %) on the same test windows, and nothing grouped by run (74.0 against 74.2 %; more
-ASPHALT pulls new days' ICE towards it). Both are reported, the ``_with_stretches`` variants
-beside the protocols as published. Training also on every window start outside the test
-partitions (their gaps and the dropped tails, class-balanced) gave 90.8 %: more windows of the
-same runs are not new information. Measured
-under the published protocol and not kept, because none gained more than seed-to-seed noise (about
-0.2 point) per window over this classifier: 500 trees or max_features 0.15-0.3 (+0.1, twice the
+gives 91.8 % published (seeds 0, 1, 2: 91.79, 91.60, 91.49 against 90.67, 91.00, 90.30; ASPHALT
+recall 79 -> 86 %) on the same test windows, and nothing grouped by run on average (74.30, 74.59,
+72.83 against 73.62, 75.52, 72.79 %; more ASPHALT pulls new days' ICE towards it, ICE recall
+64 -> 54 %). Both are reported, the ``_with_stretches`` variants beside the protocols as published.
+
+Everything below this paragraph was measured before the rotor's reflected inertia joined the
+inertial torque (``features.inertia_matrix_kgm2``), against the figures of then (published 90.69 %,
+91.65 % with the stretches, grouped 74.15 %), and not measured again. Training also on every window
+start outside the test partitions (their gaps and the dropped tails, class-balanced) gave 90.8 %:
+more windows of the same runs are not new information. Measured under the published protocol and
+not kept, because none gained more than seed-to-seed noise (about 0.2 point) per window over this
+classifier: 500 trees or max_features 0.15-0.3 (+0.1, twice the
 CPU); HistGradientBoosting (90.6 %, six times the CPU) and soft votes of it with random forest
 (90.8 %); k-nearest neighbours (87 %) and an MLP (88 %); training on every window start of the
 training partitions, class-weighted (89.6 %: fully grown trees have pure leaves, so weights do
@@ -70,12 +75,14 @@ label sequence is decoded with a switching penalty (``segment.viterbi_labels``).
 transitions are located along the path (distance travelled from the wheel speeds, position by
 dead reckoning, eq. (16)-(18)) and matched to the labelled ones within a tolerance in metres of
 path; precision and recall are reported for the default penalty and for a sweep of penalties.
+Precision is over the predicted transitions the labels can judge (``match_transitions``); those
+inside long unlabelled stretches are counted apart, as ``n_unjudged_predictions``.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.ndimage import uniform_filter1d
@@ -116,8 +123,16 @@ def make_classifier(seed: int) -> ExtraTreesClassifier:
     return ExtraTreesClassifier(n_estimators=300, max_features="sqrt", n_jobs=1, random_state=seed)
 
 
+def _ratio(count: float, total: float) -> float | None:
+    """count / total, or None when there is nothing to count (an undefined rate, null in JSON)."""
+    return float(count / total) if total else None
+
+
 def classification_metrics(y_true: np.ndarray, y_pred: np.ndarray, labels: list[str]) -> dict:
-    """Accuracy, per-class precision/recall/support and the confusion matrix (rows = truth)."""
+    """Accuracy, per-class precision/recall/support and the confusion matrix (rows = truth).
+
+    A ratio with nothing to divide by (no sample; a class never predicted, or never true) is
+    None, not 0: it is undefined, and a 0 would read as a measured failure."""
     index = {label: i for i, label in enumerate(labels)}
     confusion = np.zeros((len(labels), len(labels)), dtype=np.int64)
     np.add.at(confusion, ([index[t] for t in y_true], [index[p] for p in y_pred]), 1)
@@ -125,15 +140,15 @@ def classification_metrics(y_true: np.ndarray, y_pred: np.ndarray, labels: list[
     support = confusion.sum(axis=1)
     per_class = {
         label: {
-            "precision": float(confusion[i, i] / predicted[i]) if predicted[i] else 0.0,
-            "recall": float(confusion[i, i] / support[i]) if support[i] else 0.0,
+            "precision": _ratio(confusion[i, i], predicted[i]),
+            "recall": _ratio(confusion[i, i], support[i]),
             "support": int(support[i]),
         }
         for i, label in enumerate(labels)
     }
     total = int(confusion.sum())
     return {
-        "accuracy": float(np.trace(confusion) / total) if total else 0.0,
+        "accuracy": _ratio(np.trace(confusion), total),
         "per_class": per_class,
         "labels": labels,
         "confusion_matrix": confusion.tolist(),
@@ -145,7 +160,8 @@ class PreparedDataset:
     """Every run's window features at every start, with the protocol's partitions and windows;
     the row-labelled runs (``mixed_runs``) with their window features at every start
     (``mixed_features``), and the windows of their labelled stretches (``stretch_features`` rows,
-    ``stretch_labels``), which only ever train."""
+    ``stretch_labels``), which only ever train. ``skipped_runs`` names each run too short to use and
+    why (``{"run", "source", "reason"}``), so that no run, nor a whole terrain, drops out unseen."""
 
     runs: list[WheelRun]
     features: list[np.ndarray]
@@ -158,6 +174,7 @@ class PreparedDataset:
     stretch_labels: np.ndarray
     mixed_runs: list[WheelRun]
     mixed_features: list[np.ndarray]
+    skipped_runs: list[dict] = field(default_factory=list)
 
     def window_matrix(self, index: np.ndarray) -> np.ndarray:
         w = self.windows
@@ -176,16 +193,30 @@ class PreparedDataset:
         return np.vstack([self.features[p.run_index[i]][p.start[i] : p.start[i] + n] for i in partitions])
 
 
+def _skip(run: WheelRun, reason: str) -> dict:
+    return {"run": run.run_id, "source": run.source, "reason": reason}
+
+
 def prepare(dataset: Dataset, mapping: DatasetMapping, profile: RobotProfile) -> PreparedDataset:
     period = mapping.timing.sample_period_s
     window = samples_for(WINDOW_S, period)
-    runs = [run for run in dataset.runs if run.n_samples >= samples_for(PARTITION_S, period)]
+    partition = samples_for(PARTITION_S, period)
+    skipped = [
+        _skip(run, f"{run.n_samples} samples, shorter than one {PARTITION_S} s partition ({partition} samples)")
+        for run in dataset.runs
+        if run.n_samples < partition
+    ] + [
+        _skip(run, f"{run.n_samples} samples, shorter than one {WINDOW_S} s window ({window} samples)")
+        for run in dataset.mixed
+        if run.n_samples < window
+    ]
+    runs = [run for run in dataset.runs if run.n_samples >= partition]
     if not runs:
-        raise ValueError(f"{dataset.root}: no run is as long as one {PARTITION_S} s partition")
+        raise ValueError(f"{dataset.root}: no run is as long as one {PARTITION_S} s partition ({partition} samples)")
     features = [run_window_features(wheel_signals(run, profile, mapping.current, period), window) for run in runs]
     terrains = sorted({r.terrain for r in runs})
     names = feature_names(window, period)
-    mixed_runs = [run for run in dataset.mixed if run.row_labels is not None]
+    mixed_runs = [run for run in dataset.mixed if run.row_labels is not None and run.n_samples >= window]
     mixed_features = [run_window_features(wheel_signals(run, profile, mapping.current, period), window) for run in mixed_runs]
     # Row labels naming a terrain that no run has are never tested, so they do not train either.
     stretch_features, stretch_labels = [np.empty((0, len(names)))], [np.empty(0, str)]
@@ -194,7 +225,7 @@ def prepare(dataset: Dataset, mapping: DatasetMapping, profile: RobotProfile) ->
         known = np.isin(labels, terrains)
         stretch_features.append(run_features[starts[known]])
         stretch_labels.append(labels[known])
-    partitions = partition_runs([r.n_samples for r in runs], [r.terrain for r in runs], samples_for(PARTITION_S, period))
+    partitions = partition_runs([r.n_samples for r in runs], [r.terrain for r in runs], partition)
     return PreparedDataset(
         runs=runs,
         features=features,
@@ -207,6 +238,7 @@ def prepare(dataset: Dataset, mapping: DatasetMapping, profile: RobotProfile) ->
         stretch_labels=np.concatenate(stretch_labels),
         mixed_runs=mixed_runs,
         mixed_features=mixed_features,
+        skipped_runs=skipped,
     )
 
 
@@ -320,9 +352,19 @@ def _changes(labels: np.ndarray, distance_m: np.ndarray, first: int, last: int) 
     ]
 
 
-def match_transitions(true_tr: list[dict], predicted_tr: list[dict], tolerance_m: float) -> dict:
+def match_transitions(
+    true_tr: list[dict], predicted_tr: list[dict], tolerance_m: float, labelled_distance_m: np.ndarray
+) -> dict:
     """Match each labelled transition to the nearest unused predicted one into the same terrain
-    within ``tolerance_m`` of path; precision = matched / predicted, recall = matched / labelled."""
+    within ``tolerance_m`` of path; recall = matched / labelled.
+
+    Precision counts only the predictions that the labels can judge: a matched one, or one within
+    ``tolerance_m`` of path of a labelled row (``labelled_distance_m``, the path distance of every
+    labelled row). A change predicted inside an unlabelled stretch, farther than that from any
+    label, may be a real change nobody labelled: it is counted in ``n_unjudged_predictions``, not
+    as a false positive (on BorealTC's MIXED run 59 % of the rows are unlabelled). Rates without
+    anything to divide by are None.
+    """
     errors, used = [], set()
     for tr in true_tr:
         best = min(
@@ -333,11 +375,17 @@ def match_transitions(true_tr: list[dict], predicted_tr: list[dict], tolerance_m
         if best is not None and abs(predicted_tr[best]["distance_m"] - tr["distance_m"]) <= tolerance_m:
             used.add(best)
             errors.append(abs(predicted_tr[best]["distance_m"] - tr["distance_m"]))
+    near_label = [
+        labelled_distance_m.size > 0 and float(np.min(np.abs(labelled_distance_m - tr["distance_m"]))) <= tolerance_m
+        for tr in predicted_tr
+    ]
+    judged = sum(1 for j, near in enumerate(near_label) if near or j in used)
     return {
         "n_predicted_transitions": len(predicted_tr),
+        "n_unjudged_predictions": len(predicted_tr) - judged,
         "transitions_found": len(errors),
-        "transition_recall": len(errors) / len(true_tr) if true_tr else 0.0,
-        "transition_precision": len(errors) / len(predicted_tr) if predicted_tr else 0.0,
+        "transition_recall": _ratio(len(errors), len(true_tr)),
+        "transition_precision": _ratio(len(errors), judged),
         "transition_median_error_m": float(np.median(errors)) if errors else None,
     }
 
@@ -351,7 +399,7 @@ def evaluate_mixed(
     transition_tolerance_m: float = 5.0,
 ) -> dict:
     """Classify row-labelled run ``prepared.mixed_runs[index]`` along its path; report sample
-    accuracy and transitions."""
+    accuracy and transitions (None where the run has no labelled row or no labelled change)."""
     run, feats = prepared.mixed_runs[index], prepared.mixed_features[index]
     period = prepared.sample_period_s
     window = prepared.windows.length
@@ -366,11 +414,16 @@ def evaluate_mixed(
     centre = np.arange(feats.shape[0]) + window // 2
     distance_m, _, _ = path_distance_m(run, period, profile.body.track_width_m)
     true_tr = labelled_transitions(run.row_labels, distance_m)
+    labelled_distance_m = distance_m[run.row_labels != ""]
 
     def sample_labels(class_index: np.ndarray) -> np.ndarray:
         labels = np.full(run.n_samples, "", dtype=object)
         labels[centre] = classes[class_index]
         return labels
+
+    def transitions(labels: np.ndarray) -> dict:
+        predicted = _changes(labels, distance_m, centre[0], centre[-1])
+        return match_transitions(true_tr, predicted, transition_tolerance_m, labelled_distance_m)
 
     raw_label = sample_labels(proba.argmax(axis=1))
     decoded = sample_labels(viterbi_labels(partition_proba, switch_cost))
@@ -381,21 +434,21 @@ def evaluate_mixed(
     sweep = []
     for cost in SWITCH_COST_SWEEP:
         swept = sample_labels(viterbi_labels(partition_proba, cost))
-        scores = match_transitions(true_tr, _changes(swept, distance_m, centre[0], centre[-1]), transition_tolerance_m)
-        sweep.append({"switch_cost": cost, "accuracy": float(np.mean(swept[labelled].astype(str) == truth)), **scores})
+        accuracy = _ratio(np.sum(swept[labelled].astype(str) == truth), truth.size)
+        sweep.append({"switch_cost": cost, "accuracy": accuracy, **transitions(swept)})
     return {
         "run": run.run_id,
         "n_labelled_samples": int(labelled.sum()),
         "path_length_m": float(distance_m[-1]),
         "terrain_stretch_s": TERRAIN_STRETCH_S,
         "switch_cost": switch_cost,
-        "accuracy_raw_windows": float(np.mean(raw_label[labelled].astype(str) == truth)),
+        "accuracy_raw_windows": _ratio(np.sum(raw_label[labelled].astype(str) == truth), truth.size),
         "accuracy_decoded": decoded_metrics["accuracy"],
         "decoded": decoded_metrics,
         "transition_tolerance_m": transition_tolerance_m,
         "n_true_transitions": len(true_tr),
-        "raw_windows": match_transitions(true_tr, _changes(raw_label, distance_m, centre[0], centre[-1]), transition_tolerance_m),
-        **match_transitions(true_tr, _changes(decoded, distance_m, centre[0], centre[-1]), transition_tolerance_m),
+        "raw_windows": transitions(raw_label),
+        **transitions(decoded),
         "switch_cost_sweep": sweep,
     }
 
@@ -423,6 +476,7 @@ def evaluate_dataset(
         "n_features": len(prepared.feature_names),
         "terrains": prepared.labels,
         "rejected_files": dataset.rejected,
+        "skipped_runs": prepared.skipped_runs,
         "protocols": {},
     }
     stretch_variants = (False, True) if prepared.stretch_labels.size else (False,)

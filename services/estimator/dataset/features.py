@@ -6,8 +6,9 @@ driver's current and the wheel speed a few times a second gives the same quantit
 - drive torque per side, wheel side: ``K_t * n * eta * (|I| - bias)``, signed by the direction of
   the wheel speed when the driver reports an unsigned magnitude (the RTOB's ``K_tn I``, friction
   lumped into the bias);
-- inertial torque from the speed derivative, eq. (19)-(20): ``M_theta R^2 theta_dd`` with
-  ``theta_dd = dv/dt / R`` per side;
+- inertial torque from the speed derivative: ``(M_theta R^2 + eta n^2 J_m) theta_dd`` with
+  ``theta_dd = dv/dt / R`` per side, the body and wheels of eq. (19)-(20) plus each motor's rotor
+  reflected through its gear, as the twin's plant has it (``inertia_matrix_kgm2``);
 - rolling torque = drive - inertial (eq. (5)), and ``C_r = tau / (R N)`` (eq. (6)) on straight
   samples.
 
@@ -26,8 +27,9 @@ SNOW, at most 0.3 % on the outer wheel) and when slowing down, i.e. a wheel bein
 negative current the unsigned driver cannot report. How often the inner side brakes rather than
 drives is the skid-steer balance of lateral friction against rolling resistance, a terrain
 property. The readings also skip the inertial term, whose speed derivative from 1/127 m/s steps
-is noisy. They raise BorealTC's per-window accuracy from 90.3 % to 90.7 % under the published
-protocol and from 71.8 % to 74.2 % grouped by run (``evaluate`` module docstring).
+is noisy. They raised BorealTC's per-window accuracy from 90.3 % to 90.7 % under the published
+protocol and from 71.8 % to 74.2 % grouped by run, measured before the rotor's inertia joined the
+inertial torque; with it these features give 90.7 % and 73.6 % (``evaluate`` module docstring).
 
 Spectral features are band powers of the window's Hann-weighted periodogram up to Nyquist
 (3.25 Hz at 6.5 Hz): the paper's 3 dB cutoffs (0.7 Hz tar road, 4.0 Hz cement) fall at or beyond
@@ -46,6 +48,7 @@ from numpy.lib.stride_tricks import sliding_window_view
 
 from services.estimator.dataset.reader import CurrentModel, WheelRun
 from services.estimator.profile import RobotProfile
+from services.estimator.twin.twin import body_mass_matrix
 
 MOVING_SPEED_MPS = 0.05  # slower than this (about 6 speed quanta of 1/127 m/s) counts as standing
 STRAIGHT_YAW_RATE_RADPS = 0.15  # slower turning than this counts as driving straight
@@ -54,12 +57,18 @@ SLOPE_MIN_SPEED_SPREAD_M2PS2 = 1e-4  # about two speed quanta of spread over a w
 SIDES = ("left", "right")
 
 
-def inertia_matrix_kg(profile: RobotProfile) -> np.ndarray:
-    """M_theta of eq. (20), in kg, so that ``tau = M_theta R^2 theta_dd`` (eq. (19))."""
-    body = profile.body
-    diagonal = body.mass_kg / 4 + body.yaw_inertia_kgm2 / body.track_width_m**2 + body.wheel_inertia_kgm2 / body.wheel_radius_m**2
-    coupling = body.mass_kg / 4 - body.yaw_inertia_kgm2 / body.track_width_m**2
-    return np.array([[diagonal, coupling], [coupling, diagonal]])
+def inertia_matrix_kgm2(profile: RobotProfile, gear_efficiency: float) -> np.ndarray:
+    """Wheel-side inertia [left, right] in kg m^2: ``tau = (M_theta R^2 + eta n^2 J_m I) theta_dd``.
+
+    ``M_theta R^2`` is eq. (19)-(20); the rotor's ``n^2 J_m`` is on the diagonal, as in the twin's
+    plant (``body_mass_matrix``), because it is almost as large as the body's share (0.74 against
+    0.82 kg m^2 on the Husky): left out, every acceleration reads as rolling resistance. The rotor
+    is on the motor side of the gear, like the current's torque ``K_t I``, so its inertial torque
+    reaches the wheel through the same efficiency ``eta`` as the drive torque ``K_t n eta I`` does
+    (``K_t I = J_m n theta_dd + tau_gear / (eta n)``); the twin has no gear loss, i.e. ``eta = 1``.
+    """
+    motors = [getattr(profile.motor, side) for side in SIDES]
+    return body_mass_matrix(profile, tuple(gear_efficiency * motor.rotor_inertia_kgm2 for motor in motors))
 
 
 @dataclass(frozen=True)
@@ -99,7 +108,7 @@ def wheel_signals(run: WheelRun, profile: RobotProfile, current: CurrentModel, s
     else:
         accel_mps2 = np.zeros_like(speed)
     theta_dd = accel_mps2 / radius_m
-    inertial = (theta_dd @ inertia_matrix_kg(profile).T) * radius_m**2
+    inertial = theta_dd @ inertia_matrix_kgm2(profile, current.gear_efficiency).T
     return WheelSignals(
         sample_period_s=sample_period_s,
         wheel_radius_m=radius_m,

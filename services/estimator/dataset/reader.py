@@ -12,7 +12,9 @@ Every problem in a file is a ``DatasetFormatError`` naming the file, the line an
 
 from __future__ import annotations
 
+import codecs
 import csv
+import io
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +32,7 @@ DEFAULT_MAPPING = MAPPING_DIR / "borealtc.toml"
 
 _TIME_SCALE_S = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
 _CURRENT_SCALE_A = {"A": 1.0, "mA": 1e-3}
+GZIP_MAGIC = b"\x1f\x8b"
 
 
 class DatasetFormatError(ValueError):
@@ -132,6 +135,27 @@ def _parse_number(text: str, where: str) -> float:
     return value
 
 
+def _read_text(path: Path) -> str:
+    """The file as text: UTF-8, a leading byte-order mark dropped (spreadsheet exports write one).
+
+    Anything else (a gzip, Latin-1) is one error naming the line of the first undecodable byte, so
+    that ``load_dataset`` rejects that file and goes on with the others.
+    """
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise DatasetFormatError(f"{path}: cannot open: {exc.strerror}") from exc
+    body = raw.removeprefix(codecs.BOM_UTF8)
+    try:
+        return body.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = body.count(b"\n", 0, exc.start) + 1
+        what = "gzip-compressed: decompress it first" if body.startswith(GZIP_MAGIC) else exc.reason
+        raise DatasetFormatError(
+            f"{path}: line {line}: not UTF-8 text (byte 0x{body[exc.start]:02x} at offset {exc.start}, {what})"
+        ) from None
+
+
 def read_wheel_csv(
     path: str | Path,
     mapping: DatasetMapping,
@@ -152,12 +176,9 @@ def read_wheel_csv(
     if mapping.units.speed == "rad/s" and wheel_radius_m is None:
         raise DatasetFormatError(f"{path}: speeds in rad/s need the wheel radius (from the profile)")
     speed_scale = wheel_radius_m if mapping.units.speed == "rad/s" else 1.0
+    text = _read_text(path)
+    reader = csv.reader(io.StringIO(text, newline=""))
     try:
-        handle = path.open(newline="")
-    except OSError as exc:
-        raise DatasetFormatError(f"{path}: cannot open: {exc.strerror}") from exc
-    with handle:
-        reader = csv.reader(handle)
         header = next(reader, None)
         if header is None:
             raise DatasetFormatError(f"{path}: line 1: empty file, expected a header row")
@@ -190,6 +211,8 @@ def read_wheel_csv(
             values.append(parsed)
             if label_index is not None:
                 labels.append(row[label_index].strip())
+    except csv.Error as exc:  # e.g. a field over csv.field_size_limit(), an unclosed quote
+        raise DatasetFormatError(f"{path}: line {reader.line_num}: not a CSV row ({exc})") from None
     if len(values) < 2:
         raise DatasetFormatError(f"{path}: line {len(values) + 2}: fewer than two data rows")
     data = np.asarray(values, dtype=np.float64)

@@ -84,15 +84,26 @@ def new_secret() -> str:
     return secrets.token_urlsafe(PASSWORD_BYTES)
 
 
-def parse_credential_lines(text: str, source: str) -> list[Credential]:
-    """``user:password`` lines (blank lines and ``#`` comments skipped); errors name source and line."""
+def parse_credential_lines(text: str, source: str, *, comments: bool = True) -> list[Credential]:
+    """``user:password`` lines, read the way Zenoh 1.10 reads its dictionary file, so that the
+    users rollmap builds its access control for are the ones Zenoh authenticates: split at the first
+    ``:``, whitespace around user and password dropped, blank lines skipped (measured: Zenoh accepts
+    ``mapper : pw`` as ``mapper``/``pw`` and skips blank lines). Zenoh refuses a line without ``:``
+    ("invalid format"), so a ``#`` comment stops the router: ``comments=False`` (the users file, which
+    Zenoh reads itself) refuses them here with the line named; a credentials file, read only by
+    rollmap, may hold them. A user listed twice is refused (Zenoh would silently keep the last)."""
     out: list[Credential] = []
     seen: set[str] = set()
     for number, raw in enumerate(text.splitlines(), start=1):
         line = raw.strip()
-        if not line or line.startswith("#"):
+        if not line:
             continue
-        user, sep, password = line.partition(":")
+        if line.startswith("#"):
+            if comments:
+                continue
+            raise CredentialsError(f"{source}, line {number}: a comment, but Zenoh reads this file itself and "
+                                   f"accepts only user:password lines")
+        user, sep, password = (part.strip() for part in line.partition(":"))
         if not sep or not user or not password:
             raise CredentialsError(f"{source}, line {number}: expected user:password")
         try:
@@ -123,9 +134,9 @@ def read_credential(path: str | Path) -> Credential:
 
 
 def read_users(path: str | Path) -> list[Credential]:
-    """The router's dictionary file."""
+    """The router's dictionary file (no comments: Zenoh reads it too, see `parse_credential_lines`)."""
     path = Path(path)
-    users = parse_credential_lines(_read(path, "the Zenoh users file"), str(path))
+    users = parse_credential_lines(_read(path, "the Zenoh users file"), str(path), comments=False)
     if not users:
         raise CredentialsError(f"{path}: no user:password line (run `rollmap secrets init`)")
     return users
@@ -232,6 +243,14 @@ class SecretsLayout:
     def robot_credential_file(self, robot_id: str) -> Path:
         return self.credential_file(robot_user(robot_id))
 
+    def existing_users(self) -> set[str]:
+        """The users that have a credentials file here (the principals the users file is built from)."""
+        services = {user for user in SERVICE_USERS if self.credential_file(user).exists()}
+        robots_dir = self.root / ROBOTS_DIR
+        robots = {robot_user(p.stem) for p in robots_dir.glob("*.cred") if keys.valid_robot_id(p.stem)} \
+            if robots_dir.is_dir() else set()
+        return services | robots
+
 
 def write_private(path: Path, text: str) -> None:
     """Write ``text`` so that no other user can read it, ever: created 0600, replaced atomically."""
@@ -261,18 +280,24 @@ def write_fleet_secrets(root: str | Path, robot_ids: Iterable[str], *, rotate: I
     """Create (or complete) the fleet's secrets under ``root``; existing secrets are kept.
 
     ``rotate``: users whose password is replaced (their old one stops working once the router
-    restarts). Returns ``{"created": [...], "rotated": [...], "kept": [...]}`` (users, plus
-    ``api-token``). The users file is always rewritten from the per-user files, so it lists exactly
-    the principals that have a credentials file.
+    restarts); each must already have a credentials file, else `CredentialsError` before anything
+    is written: rotation never creates a principal, so a mistyped user (``robot.r11`` for
+    ``robot.r1``) cannot add a valid login while the intended one stays unchanged. Returns
+    ``{"created": [...], "rotated": [...], "kept": [...]}`` (users, plus ``api-token``). The users
+    file is always rewritten from the per-user files, so it lists exactly the principals that have a
+    credentials file.
     """
     layout = SecretsLayout(Path(root))
     layout.root.mkdir(mode=0o700, parents=True, exist_ok=True)
     os.chmod(layout.root, 0o700)
     rotate = {check_user(u) for u in (rotate or ())}
-    wanted = set(SERVICE_USERS) | {robot_user(r) for r in robot_ids} | set(rotate)
-    robots_dir = layout.root / ROBOTS_DIR
-    if robots_dir.is_dir():
-        wanted |= {robot_user(p.stem) for p in robots_dir.glob("*.cred") if keys.valid_robot_id(p.stem)}
+    existing = layout.existing_users()
+    for user in sorted(rotate - existing):
+        robot_id = robot_of_user(user)
+        robots = "" if robot_id is None else f" --robots {robot_id}"
+        raise CredentialsError(f"cannot rotate {user!r}: it has no credentials ({layout.credential_file(user)} "
+                               f"does not exist); add it with `rollmap secrets init --dir {layout.root}{robots}`")
+    wanted = set(SERVICE_USERS) | {robot_user(r) for r in robot_ids} | existing
     report: dict[str, list[str]] = {"created": [], "rotated": [], "kept": []}
     creds: list[Credential] = []
     for user in sorted(wanted):

@@ -20,7 +20,11 @@ file (``--zenoh-credentials`` or ``ROLLMAP_ZENOH_CREDENTIALS``, one ``user:passw
 authenticates with it.
 
 `open_session` opens a client's session so that Ctrl-C and SIGTERM still work while it waits for its
-router (`zenoh.open` itself waits in native code, where Python runs no signal handler).
+router (`zenoh.open` itself waits in native code, where Python runs no signal handler), and says so
+with a WARNING when the router is there but refuses the session (its credentials).
+
+`init_zenoh_log` starts Zenoh's own log for every process that shows it, without the password that
+`zenoh.open` would log at DEBUG.
 """
 
 from __future__ import annotations
@@ -29,6 +33,8 @@ import argparse
 import json
 import logging
 import os
+import re
+import socket
 import threading
 import time
 from collections.abc import Iterable
@@ -44,6 +50,15 @@ CREDENTIALS_ENV = "ROLLMAP_ZENOH_CREDENTIALS"
 WAIT_NOTICE_S = 1.0
 """How long `open_session` waits before it logs that the router is not there yet (one on loopback
 answers within milliseconds)."""
+REFUSAL_CHECK_S = 1.0
+"""How often `open_session`, while it waits, checks whether the router is up but refuses the session."""
+TCP_CHECK_TIMEOUT_S = 0.5
+"""Connect timeout of that check's TCP probe of each router endpoint."""
+CONFIG_LOG_TARGET = "zenoh::api::session"
+"""The Zenoh log target under which `zenoh.open` logs its whole Config at DEBUG, a client's
+password included (``usrpwd: UsrPwdConf { user: Some("mapper"), password: Some("...") }``)."""
+_LEVEL_RANKS = {"off": 0, "error": 1, "warn": 2, "info": 3, "debug": 4, "trace": 5} | {
+    str(rank): rank for rank in range(6)}
 
 log = logging.getLogger(__name__)
 
@@ -144,6 +159,47 @@ def add_zenoh_args(parser: argparse.ArgumentParser, role: str) -> None:
         )
 
 
+def init_zenoh_log(default_level: str) -> None:
+    """Start Zenoh's log (stderr) with the filter of ``RUST_LOG`` (``default_level`` when unset), but
+    with `CONFIG_LOG_TARGET` capped at info: with ``RUST_LOG=debug`` a client's `zenoh.open` logged
+    its Config, the password of ``--zenoh-credentials`` in clear, into any log collector.
+
+    Zenoh reads ``RUST_LOG`` itself before its fallback, so the variable is hidden from it for the
+    call (and put back: children and later readers see it unchanged)."""
+    import zenoh
+
+    log_filter = zenoh_log_filter(os.environ.get("RUST_LOG") or default_level)
+    saved = os.environ.pop("RUST_LOG", None)
+    try:
+        zenoh.init_log_from_env_or(log_filter)
+    finally:
+        if saved is not None:
+            os.environ["RUST_LOG"] = saved
+
+
+def zenoh_log_filter(log_filter: str) -> str:
+    """``log_filter`` (``RUST_LOG`` syntax) with `CONFIG_LOG_TARGET` capped at info, and unchanged
+    where that target logs at info or less already (a cap appended then would raise it)."""
+    if _target_level(log_filter, CONFIG_LOG_TARGET) <= _LEVEL_RANKS["info"]:
+        return log_filter
+    return f"{log_filter},{CONFIG_LOG_TARGET}=info"
+
+
+def _target_level(log_filter: str, target: str) -> int:
+    """The level rank a tracing ``EnvFilter`` string (``RUST_LOG`` syntax) gives ``target``: its longest
+    matching ``prefix=level`` directive, a bare level for any target, a bare target meaning trace;
+    none matching: error (a rank at or below info needs no cap either way)."""
+    rank, matched = _LEVEL_RANKS["error"], -1
+    for directive in filter(None, (part.strip() for part in log_filter.split(","))):
+        name, sep, level = directive.rpartition("=")
+        if not sep:
+            name, level = ("", directive) if directive.lower() in _LEVEL_RANKS else (directive, "trace")
+        name = name.split("[", 1)[0]
+        if target.startswith(name) and len(name) > matched and level.lower() in _LEVEL_RANKS:
+            rank, matched = _LEVEL_RANKS[level.lower()], len(name)
+    return rank
+
+
 def config_from_args(args: argparse.Namespace, role: str) -> zenoh.Config:
     """The config that `add_zenoh_args` flags describe."""
     if role == "router":
@@ -198,6 +254,61 @@ def _router_endpoints(config: zenoh.Config) -> str:
     return ", ".join(endpoints) if isinstance(endpoints, list) and endpoints else json.dumps(endpoints)
 
 
+def _tcp_addresses(config: zenoh.Config) -> list[tuple[str, int]]:
+    """(host, port) of the ``tcp/`` and ``tls/`` connect endpoints of ``config`` (others: none)."""
+    endpoints = json.loads(config.get_json("connect/endpoints"))
+    out = []
+    for endpoint in endpoints if isinstance(endpoints, list) else []:
+        match = re.fullmatch(r"(?:tcp|tls)/\[?([^\]?#]+?)\]?:(\d+)(?:[?#].*)?", str(endpoint))
+        if match:
+            out.append((match[1], int(match[2])))
+    return out
+
+
+def _accepts_tcp(address: tuple[str, int]) -> bool:
+    try:
+        with socket.create_connection(address, timeout=TCP_CHECK_TIMEOUT_S):
+            return True
+    except OSError:
+        return False
+
+
+def _refusal_warning(config: zenoh.Config) -> str:
+    user = json.loads(config.get_json("transport/auth/usrpwd/user"))
+    if user is None:
+        why = f"without credentials: a secured router needs --zenoh-credentials FILE (or ${CREDENTIALS_ENV})"
+    else:
+        why = (f"as user {user!r}: check its credentials file (--zenoh-credentials or ${CREDENTIALS_ENV}) "
+               f"against the router's --zenoh-users file")
+    return (f"the router at {_router_endpoints(config)} accepts connections but refuses this session {why}; "
+            f"still waiting, in case the router restarts with new users")
+
+
+def _watch_for_refusal(config: zenoh.Config, finished: threading.Event) -> None:
+    """Until ``finished``: every `REFUSAL_CHECK_S`, if a router endpoint accepts TCP connections, try
+    one open with the same credentials that fails at once instead of waiting; refused there means
+    the router is up and refuses the session, logged once as a WARNING; accepted, the waiting open
+    gets in at its next retry, and the watch ends. The probe is a plain client (no listener of its
+    own to clash with a peer config's, no multicast). Runs in its own daemon thread: name resolution
+    and the probe may block (a silent host, a port that is no Zenoh)."""
+    import zenoh
+
+    addresses = _tcp_addresses(config)
+    probe = zenoh.Config.from_json5(str(config))
+    for key, value in (("mode", '"client"'), ("connect/timeout_ms", "0"), ("listen/endpoints", "[]"),
+                       ("scouting/multicast/enabled", "false")):
+        probe.insert_json5(key, value)
+    while addresses and not finished.wait(REFUSAL_CHECK_S):
+        if not any(_accepts_tcp(address) for address in addresses):
+            continue
+        try:
+            zenoh.open(probe).close()
+        except zenoh.ZError:
+            if not finished.is_set():
+                log.warning("%s", _refusal_warning(config))
+        return
+
+
 def open_session(config: zenoh.Config, stop: threading.Event) -> zenoh.Session:
     """``zenoh.open(config)``, interrupted by ``stop``: raises `OpenInterrupted` when ``stop`` is set
     before the session is open, and the open's own error (``zenoh.ZError``) when it fails.
@@ -207,15 +318,29 @@ def open_session(config: zenoh.Config, stop: threading.Event) -> zenoh.Session:
     until a router appeared, and only SIGKILL ended the process. Here the open runs in a daemon
     thread and the calling (main) thread waits for it in short slices, so its signal handlers run and
     can set ``stop``; after `WAIT_NOTICE_S` one line says which router it waits for.
+
+    A router that is up but refuses the session (a wrong, missing or not yet known credential) looks
+    the same to `zenoh.open`: it retries forever. `_watch_for_refusal` tells the two apart and logs
+    one WARNING naming ``--zenoh-credentials``; the open keeps waiting rather than failing, because
+    the users file a router reads at its start can lag behind the credentials for a while:
+    ``secrets rotate`` or ``secrets init --robots`` followed by a restart of the services before the
+    router's (or all at once, as ``docker compose restart`` does). Then Zenoh's next retry gets in as
+    soon as the router is back with the new users, with no second restart of every service, and a
+    credential that is really wrong is named in the log within `REFUSAL_CHECK_S`.
     """
     opening = _Opening(config)
+    finished = threading.Event()
+    threading.Thread(target=_watch_for_refusal, args=(config, finished), name="zenoh-refusal", daemon=True).start()
     notice_at, noticed = time.monotonic() + WAIT_NOTICE_S, False
-    while not opening.done.wait(0.1):
-        if stop.is_set() and opening.abandon():
-            raise OpenInterrupted(f"stopped while waiting for the router at {_router_endpoints(config)}")
-        if not noticed and time.monotonic() >= notice_at:
-            noticed = True
-            log.info("waiting for the router at %s", _router_endpoints(config))
+    try:
+        while not opening.done.wait(0.1):
+            if stop.is_set() and opening.abandon():
+                raise OpenInterrupted(f"stopped while waiting for the router at {_router_endpoints(config)}")
+            if not noticed and time.monotonic() >= notice_at:
+                noticed = True
+                log.info("waiting for the router at %s", _router_endpoints(config))
+    finally:
+        finished.set()
     if opening.error is not None:
         raise opening.error
     return opening.session

@@ -27,11 +27,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import sys
+
     import uvicorn
 
-    from services.api.app import create_app
+    from services.api.app import create_app, zenoh_client_config
     from services.api.settings import ApiSettings
     from services.logging_setup import configure_from_args
+    from services.security import CredentialsError
 
     configure_from_args("api", args)
     overrides = {
@@ -42,6 +45,11 @@ def run(args: argparse.Namespace) -> int:
         "offline_debounce_s": args.offline_debounce,
     }
     settings = ApiSettings(**{k: v for k, v in overrides.items() if v is not None})
-    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_config=None,
-                access_log=False, timeout_graceful_shutdown=5)
+    try:  # the credentials are checked here too: in the app's lifespan uvicorn makes a bad file a traceback
+        zenoh_client_config(settings)
+        app = create_app(settings)  # reads the API token files
+    except CredentialsError as exc:
+        print(f"rollmap api: {exc}", file=sys.stderr)
+        return 2
+    uvicorn.run(app, host=args.host, port=args.port, log_config=None, access_log=False, timeout_graceful_shutdown=5)
     return 0

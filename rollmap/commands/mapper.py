@@ -45,7 +45,8 @@ def run(args: argparse.Namespace) -> int:
             drift_max_m=args.drift_max_m,
             max_batch=args.max_batch,
         )
-    except ValueError as exc:
+        config = config_from_args(args, "client")
+    except ValueError as exc:  # the settings, or an unusable --zenoh-credentials file (a CredentialsError)
         print(f"rollmap mapper: {exc}", file=sys.stderr)
         return 2
-    return run_mapper(settings, config_from_args(args, "client"))
+    return run_mapper(settings, config)

@@ -33,14 +33,15 @@ def run(args: argparse.Namespace) -> int:
 
     from services.logging_setup import configure_from_args
     from services.process_metrics import MetricsEndpoint
-    from services.zenoh_config import CONFIG_ENV, DEFAULT_ENDPOINT, config_from_args
+    from services.security import CredentialsError
+    from services.zenoh_config import CONFIG_ENV, DEFAULT_ENDPOINT, config_from_args, init_zenoh_log
 
     configure_from_args("router", args)
     log = logging.getLogger("rollmap.router")
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    zenoh.init_log_from_env_or("warn")
+    init_zenoh_log("warn")
     try:
         with MetricsEndpoint(args, "router") as process, zenoh.open(config_from_args(args, "router")) as session:
             log.info("router ready, zid %s, listening on %s%s", session.zid(), args.listen or "default",
@@ -52,12 +53,13 @@ def run(args: argparse.Namespace) -> int:
                 while not stop.wait(1.0):
                     metrics.update()
             log.info("router stopping")
-    except OSError as exc:
+    except (OSError, CredentialsError) as exc:  # a metrics port it cannot bind, an unusable --zenoh-users file
         print(f"rollmap router: {exc}")
         return 2
     except zenoh.ZError as exc:  # an endpoint it cannot listen on (bad port, address in use), a bad config
         config_file = args.zenoh_config or os.environ.get(CONFIG_ENV)
-        where = f"Zenoh config {config_file}" if config_file else f"--listen {', '.join(args.listen or [DEFAULT_ENDPOINT])}"
+        listen = ", ".join(args.listen or [DEFAULT_ENDPOINT])
+        where = f"Zenoh config {config_file}" if config_file else f"--listen {listen}"
         print(f"rollmap router: cannot start ({where}): {exc}")
         return 2
     return 0

@@ -5,7 +5,8 @@ to run at every start): ``D/zenoh-users.txt`` for the router (``rollmap router -
 ``D/mapper.cred``, ``D/api.cred`` and ``D/robots/<id>.cred`` for the clients
 (``--zenoh-credentials``), ``D/api-token`` for the API's state-changing endpoints. Every file is
 0600 in a 0700 directory. ``rollmap secrets rotate --dir D`` replaces every password and the token
-(or only ``--users``); restart the router, then the services, for the new ones to take effect.
+(or only ``--users``, each of which must already have credentials: rotate never adds a user, init
+does); restart the router, then the services, for the new ones to take effect.
 No secret is ever printed.
 """
 
@@ -39,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from schemas.keys import KeyExprError
-    from services.security import CredentialsError, SecretsLayout, read_users, write_fleet_secrets
+    from services.security import CredentialsError, SecretsLayout, write_fleet_secrets
 
     root = Path(args.dir)
     try:
@@ -49,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
             layout = SecretsLayout(root)
             if not layout.users_file.exists():
                 raise CredentialsError(f"{layout.users_file} does not exist: run `rollmap secrets init` first")
-            users = _split(args.users) or [c.user for c in read_users(layout.users_file)]
+            users = _split(args.users) or sorted(layout.existing_users())
             report = write_fleet_secrets(root, [], rotate=users, rotate_api_token=args.users is None)
     except (CredentialsError, KeyExprError, OSError) as exc:
         print(f"rollmap secrets: {exc}", file=sys.stderr)

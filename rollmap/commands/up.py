@@ -166,10 +166,14 @@ def run(args: argparse.Namespace) -> int:
     if args.secure:
         import os
 
-        from services.security import SecretsLayout, write_fleet_secrets
+        from services.security import CredentialsError, SecretsLayout, write_fleet_secrets
 
         secrets = SecretsLayout(Path(args.data_dir) / "secrets")
-        write_fleet_secrets(secrets.root, [f"r{k}" for k in range(1, args.robots + 1)])
+        try:
+            write_fleet_secrets(secrets.root, [f"r{k}" for k in range(1, args.robots + 1)])
+        except (CredentialsError, OSError) as exc:  # a kept secrets file it cannot use, a directory it cannot write
+            print(f"rollmap up: --secure: {exc}", file=sys.stderr)
+            return 2
         os.environ["ROLLMAP_API_TOKEN_FILE"] = str(secrets.api_token_file)  # the API child inherits it
     log = logging.getLogger("rollmap.up")
     data = Path(args.data_dir)

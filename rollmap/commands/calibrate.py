@@ -221,6 +221,9 @@ def run_terrain(args: argparse.Namespace) -> int:
             save_library(args.library, library)
     except (ProfileError, LibraryError, LogFormatError, EstimatorInputError, OSError, ValueError) as exc:
         return _error("terrain", str(exc))
+    if no_corner := sum(not math.isfinite(w.cutoff_hz) for w in windows):
+        print(f"rollmap calibrate terrain: note: {no_corner} of {len(windows)} windows found no 3 dB corner in "
+              "their spectrum band; the C_r and cutoff statistics leave them out", file=sys.stderr)
     line = signature.robots.get(profile.name)
     if line is None:
         print(f"rollmap calibrate terrain: warning: every window is at one speed ({signature.speeds_mps} m/s), so "

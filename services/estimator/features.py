@@ -16,8 +16,10 @@
   through the observer's known response, ``S0 |H(f)|^2 / (1 + (f/fc)^2) + floor``, is fitted to
   it by the Whittle (chi-squared) likelihood of the log-spectrum, in log parameters, and the 3 dB
   cutoff is where the terrain part ``S0 / (1 + (f/fc)^2) + floor`` falls to half its
-  zero-frequency value. ``|H|^2`` is the product of first-order low-passes at the observer
-  bandwidths (``observer_gain2``), so the cutoff is a property of the ground, not of the robot.
+  zero-frequency value (none when the fitted corner ends at a bound of its search or the read-off
+  lies above the fitted band: neither is measured). ``|H|^2`` is the product of first-order
+  low-passes at the observer bandwidths (``observer_gain2``), so the cutoff is a property of the
+  ground, not of the robot.
   The two wheels' PSDs are pooled for the window's cutoff (independent textures, same terrain).
 """
 
@@ -32,6 +34,12 @@ from numba import njit
 from scipy import signal
 
 TUKEY_WHISKER_IQR = 1.5
+# How close (in log Hz) a fitted corner may come to either end of its search (e^3 either side of
+# the band) and still count as found. The fit lands on a bound it is pushed against, or stalls
+# short of it where the likelihood flattens towards it: by up to 1e-6 in the twin's windows, by
+# 0.085 on a noiseless 1/f^2 roll-off over a floor. Corners found inside the search lay 0.26 or
+# more from either bound in 2895 twin fits (2.5 s, 5 s and whole windows, every terrain).
+_FC_BOUND_TOL = 0.1
 
 
 @dataclass(frozen=True)
@@ -52,7 +60,8 @@ class SpectrumConfig:
 
     def __post_init__(self) -> None:
         if not (self.segment_s > 0 and self.fit_max_hz > 0 and self.keep_max_hz > 0 and self.harmonics >= 0):
-            raise ValueError(f"SpectrumConfig needs positive segment_s, fit_max_hz, keep_max_hz and harmonics >= 0: {self}")
+            raise ValueError("SpectrumConfig needs positive segment_s, fit_max_hz, keep_max_hz and harmonics >= 0: "
+                             f"{self}")
 
 
 @dataclass(frozen=True)
@@ -400,12 +409,23 @@ def _grid_start(freq_hz, psd, gain2, n_grid):
 def lorentzian_cutoff_hz(freq_hz: np.ndarray, psd: np.ndarray, fit_max_hz: float,
                          gain2: np.ndarray | None = None) -> float:
     """3 dB cutoff (Hz) of ``S0/(1+(f/fc)^2) + floor`` fitted to a PSD seen through ``gain2``
-    (``|H(f)|^2`` per bin, default 1), or NaN if there is no corner.
+    (``|H(f)|^2`` per bin, default 1), or NaN if no corner was measured.
 
     Bins from the second non-zero one (the first is shaped by detrending) up to ``fit_max_hz``.
     The fit starts from the best of a log-spaced grid of ``fc`` (``_grid_start``) and is refined
     by maximum likelihood in log parameters (``_whittle_fit``), with ``fc`` kept within a factor
     e^3 of the band and ``S0``, ``floor`` within the PSD's range widened by its own span.
+
+    NaN when the terrain part does not stand above the floor, when the fitted ``fc`` ends at (within
+    ``_FC_BOUND_TOL`` in log of) either end of its search, and when the read-off lies above the
+    highest fitted bin. At a bound the likelihood was still rising towards it: the spectrum is flat
+    over the band (the corner is somewhere above it) or rolls off over all of it (somewhere below),
+    and the number is the search's limit (the top bin times e^3: 241 Hz for a band ending at 12 Hz),
+    not the ground's. Above the band the terrain part falls by less than 3 dB within the bins the fit
+    sees, so the half-power point is an extrapolation of the model, not a measurement (and above
+    ``fit_max_hz`` the encoder noise is no flat floor to check it against). A NaN cutoff is the
+    documented ``null``: the paper classifier calls such a window ``unknown``, calibration leaves
+    it out of the cutoff statistics.
     """
     if len(freq_hz) < 3:
         return math.nan
@@ -419,10 +439,12 @@ def lorentzian_cutoff_hz(freq_hz: np.ndarray, psd: np.ndarray, fit_max_hz: float
     span = log_p_max - log_p_min
     lower = np.array([log_p_min - span, math.log(f[0]) - 3.0, log_p_min - span])
     upper = np.array([log_p_max + span, math.log(f[-1]) + 3.0, log_p_max])
-    s0_fit, fc_fit, floor_fit = np.exp(_whittle_fit(_grid_start(f, p, h2, 40), lower, upper, f, p, h2))
-    if s0_fit <= floor_fit:
+    fit = _whittle_fit(_grid_start(f, p, h2, 40), lower, upper, f, p, h2)
+    s0_fit, fc_fit, floor_fit = np.exp(fit)
+    if s0_fit <= floor_fit or not lower[1] + _FC_BOUND_TOL < fit[1] < upper[1] - _FC_BOUND_TOL:
         return math.nan
-    return float(fc_fit * math.sqrt((s0_fit + floor_fit) / (s0_fit - floor_fit)))
+    cutoff = fc_fit * math.sqrt((s0_fit + floor_fit) / (s0_fit - floor_fit))
+    return float(cutoff) if cutoff <= f[-1] else math.nan
 
 
 @njit(cache=True)
@@ -514,7 +536,8 @@ def window_features(
             gain2 = observer_gain2(freq, observer_bandwidths_radps, q, sample_period_s)
         psds.append(psd)
         cutoff = lorentzian_cutoff_hz(freq, psd, config.fit_max_hz, gain2)
-        stats.append(wheel_stats(torque_per_wheel[i], cutoff, eccentricity, direction, wheel_radius_m, normal_load_n[i]))
+        stats.append(wheel_stats(torque_per_wheel[i], cutoff, eccentricity, direction, wheel_radius_m,
+                                 normal_load_n[i]))
     pooled = 0.5 * (psds[0] + psds[1])
     keep = freq <= config.keep_max_hz
     return WindowFeatures(

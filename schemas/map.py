@@ -207,17 +207,49 @@ class RunStats(WireModel):
     groups: tuple[RunStatsGroup, ...]
 
 
+MAX_ACK_INTERVALS = 64
+"""An acknowledgement lists at most this many ``above`` intervals; a run with more gaps gets several."""
+
+
 class ObservationAck(WireModel):
-    """Published on ``rollmap/map/ack/{robot_id}`` after each commit and again every second while the
-    robot is alive: every observation of ``run_id`` with ``seq <= acked_seq`` is stored in the map's
-    database. A robot's outbox may forget those and re-sends the rest. Never sent for what was not
-    committed (e.g. while the disk is full)."""
+    """Published on ``rollmap/map/ack/{robot_id}`` after each commit, when a duplicate comes (its
+    robot lost the acknowledgement, perhaps long ago), and again every second while the robot is
+    alive: every observation of ``run_id`` with ``seq <= acked_seq`` (-1: not even seq 0) or inside
+    one of the ``above`` intervals ``[lo, hi]`` is stored in the map's database, or refused for good
+    (implausible, too many labels: a re-send would be refused again). A robot's outbox may forget
+    those and re-sends the rest. Never sent for what was not committed (e.g. while the disk is full).
+
+    ``above`` lets the outbox forget what is stored beyond a gap: a gap may never fill (seqs a full
+    outbox dropped), and everything after it would otherwise be re-sent forever. At most
+    `MAX_ACK_INTERVALS` per message; a run with more gaps gets several messages with the same
+    ``acked_seq``. It was added without a `SCHEMA_VERSION` bump because it changes nothing for a
+    receiver that ignores it: an acknowledgement without intervals is sent without the field, byte
+    for byte what a robot older than it reads, and one with intervals or ``acked_seq`` -1 (which
+    such a robot could not use anyway) it refuses and counts. A message from a mapper older than the
+    field reads as no intervals."""
 
     robot_id: RobotId
     run_id: RunId
-    acked_seq: Seq
+    acked_seq: int = Field(ge=-1, le=2**63 - 1)
     missing: int = Field(ge=0, description="seqs below the highest applied one still missing")
     time_unix_s: float
+    above: tuple[tuple[Seq, Seq], ...] = Field(
+        default=(), max_length=MAX_ACK_INTERVALS,
+        description="intervals [lo, hi] of stored seqs beyond acked_seq + 1, sorted, disjoint")
+
+    @model_validator(mode="after")
+    def _intervals_above(self) -> "ObservationAck":
+        low = self.acked_seq + 1
+        for lo, hi in self.above:
+            if not low < lo <= hi:
+                raise ValueError(f"above: interval [{lo}, {hi}] is not sorted above acked_seq + 1 = "
+                                 f"{self.acked_seq + 1} and the intervals before it")
+            low = hi + 1
+        return self
+
+    def to_json_bytes(self) -> bytes:
+        """Without ``above`` when it is empty: the message a robot older than the field reads."""
+        return self.model_dump_json(exclude=None if self.above else {"above"}).encode()
 
 
 class RobotIngest(WireModel):

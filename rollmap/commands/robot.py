@@ -252,7 +252,9 @@ def run(args: argparse.Namespace) -> int:
                   drain_timeout_s=args.drain_timeout)
     except OpenInterrupted as exc:  # Ctrl-C before any router answered: nothing ran, the outbox keeps its entries
         log.info("robot %s: %s", args.robot_id, exc)
-    except (ValueError, OSError) as exc:  # a bad log (already reported on the status key) or metrics port
+    except (ValueError, OSError) as exc:
+        # a bad log or an outbox it cannot write (`OutboxError`, naming the file; both already reported on
+        # the status key), or the metrics port
         print(f"rollmap robot: {exc}")
         return 2
     finally:

@@ -7,16 +7,24 @@ is lost with the robot process and bounded. With the outbox, what the mapper has
 re-sent, after a partition of any length, a router or mapper restart, a disk-full mapper or a robot
 restart; the mapper applies each ``(robot, run, seq)`` once, so re-sending is always safe.
 
-- `Outbox`: the SQLite store (one file per robot): ``add``, ``ack``, ``pending``. Thread-safe.
+- `Outbox`: the SQLite store (one file per robot): ``add``, ``ack``, ``pending``, ``due``. Thread-safe.
+  A write it cannot make (disk full, file unwritable) raises `OutboxError`, naming the file.
 - `OutboxPublisher`: the Zenoh shell. ``send(run_id, seq, payload)`` stores and hands the payload to
   its own thread, which publishes through `services.mapper.client.observation_publisher` (so the
   robot's control loop never waits on the network), listens to ``rollmap/map/ack/{robot_id}``
-  (`ObservationAck`) and prunes, and re-sends pending observations when the acknowledgement has not
-  advanced for ``resend_after_s`` (a lost observation, a partition, a mapper that was away).
-  ``drain(timeout_s)`` waits (bounded) until everything is acknowledged, at the end of a mission.
+  (`ObservationAck`: the seq up to which everything is stored and the stored intervals above it)
+  and prunes, and re-sends pending observations when the acknowledgement has not advanced for
+  ``resend_after_s`` (a lost observation, a partition, a mapper that was away): at most
+  `RESEND_BATCH` per tick, those least recently sent first (each entry's ``last_sent``), so every
+  pending observation gets its turn however many others wait. ``drain(timeout_s)`` waits (bounded)
+  until everything is acknowledged, at the end of a mission.
 
-Its figures (``rollmap_robot_observations_{published,resent,acked}_total``, ``..._pending``, per
-``robot_id``) are in `services.metrics.REGISTRY`, served by ``rollmap robot --metrics-port``.
+A full outbox drops its oldest entries. The robot gives those up: the mapper acknowledges the
+intervals stored above the gap they leave, so the observations after it are still forgotten once
+stored, and the drops are counted (``rollmap_robot_observations_dropped_total``).
+
+Its figures (``rollmap_robot_observations_{published,resent,acked,dropped}_total``, ``..._pending``,
+per ``robot_id``) are in `services.metrics.REGISTRY`, served by ``rollmap robot --metrics-port``.
 """
 
 from __future__ import annotations
@@ -24,8 +32,11 @@ from __future__ import annotations
 import logging
 import os
 import queue
+import sqlite3
 import threading
 import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -43,7 +54,7 @@ log = logging.getLogger("rollmap.outbox")
 RESEND_AFTER_S = 2.0
 """Pending observations are re-sent when no acknowledgement advanced for this long."""
 RESEND_BATCH = 500
-"""At most this many observations are re-sent per tick (oldest first)."""
+"""At most this many observations are re-sent per tick, those least recently sent first."""
 MAX_ENTRIES = 500_000
 """Outbox bound (about 1 KB each); beyond it the oldest are dropped, loudly and counted."""
 
@@ -54,6 +65,8 @@ RESENT = REGISTRY.counter("rollmap_robot_observations_resent_total",
 ACKED = REGISTRY.counter("rollmap_robot_observations_acked_total",
                          "Observations the mapper acknowledged as stored (removed from the outbox)")
 PENDING = REGISTRY.gauge("rollmap_robot_observations_pending", "Observations in the outbox, not yet acknowledged")
+DROPPED = REGISTRY.counter("rollmap_robot_observations_dropped_total",
+                           "Observations given up unacknowledged because the outbox was full (oldest first)")
 ACKS_REJECTED = REGISTRY.counter("rollmap_robot_acks_rejected_total", "Acknowledgements that could not be decoded")
 
 
@@ -66,16 +79,30 @@ class OutboxEntry:
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS outbox (id INTEGER PRIMARY KEY AUTOINCREMENT, run_id TEXT NOT NULL, seq INTEGER NOT NULL,
-                                   payload BLOB NOT NULL, UNIQUE (run_id, seq));
+                                   payload BLOB NOT NULL, last_sent REAL NOT NULL DEFAULT 0, UNIQUE (run_id, seq));
 CREATE TABLE IF NOT EXISTS acked (run_id TEXT PRIMARY KEY, seq INTEGER NOT NULL);
 """
+LAST_SENT_INDEX = "CREATE INDEX IF NOT EXISTS outbox_last_sent ON outbox (last_sent, id)"
+"""Re-sends pick the least recently sent entries of an outbox of up to `MAX_ENTRIES` (created after
+the column is added to an outbox written before ``last_sent`` existed)."""
+
+
+NEVER_SENT = float("-inf")
+"""``last_sent`` of an entry due at once, whatever the monotonic clock reads (it starts near 0 at boot)."""
+
+
+class OutboxError(OSError):
+    """The outbox file could not be written (disk full, file unwritable); the message names it."""
 
 
 class Outbox:
     """Observations not yet acknowledged, in one SQLite file (synchronous=FULL: a power cut keeps them).
     A file that is not an outbox (another program's database, a map) raises ``ForeignDatabaseError``
     and is left unchanged, and one another robot process holds raises ``DatabaseInUseError``
-    (`services.sqlite_file`)."""
+    (`services.sqlite_file`). ``last_sent`` is when each entry was last published, in monotonic
+    seconds of the robot process (`OutboxPublisher` makes all of them due when it starts: another
+    process's clock, perhaps another boot's); an outbox written before the column existed gets it,
+    0, so its entries are due at once."""
 
     def __init__(self, path: str | Path, max_entries: int = MAX_ENTRIES) -> None:
         self.path = Path(path)
@@ -85,13 +112,17 @@ class Outbox:
         self._lock = threading.Lock()
         self._owner = lock_exclusive(self.path)  # one robot process per outbox
         try:
-            self._db = open_owned(self.path, OUTBOX_APPLICATION_ID, schema_layout(SCHEMA))
+            self._db = open_owned(self.path, OUTBOX_APPLICATION_ID, schema_layout(SCHEMA),
+                                  added_columns={"outbox": frozenset({"last_sent"})})
         except BaseException:
             os.close(self._owner)
             raise
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.executescript(SCHEMA)
+        if "last_sent" not in {row[1] for row in self._db.execute("PRAGMA table_info(outbox)")}:
+            self._db.execute("ALTER TABLE outbox ADD COLUMN last_sent REAL NOT NULL DEFAULT 0")
+        self._db.execute(LAST_SENT_INDEX)
 
     def close(self) -> None:
         with self._lock:
@@ -102,29 +133,50 @@ class Outbox:
         with self._lock:
             return self._db.execute("SELECT COUNT(*) FROM outbox").fetchone()[0]
 
-    def add(self, run_id: str, seq: int, payload: bytes) -> bool:
-        """Store one observation (durably, before it is published); False if already acknowledged or stored."""
+    @contextmanager
+    def _writing(self) -> Iterator[None]:
+        """Hold the lock for a write; a failed one (disk full) rolls back and is an `OutboxError`."""
         with self._lock:
+            try:
+                yield
+            except sqlite3.Error as exc:
+                if self._db.in_transaction:
+                    self._db.rollback()
+                raise OutboxError(f"outbox {self.path}: {exc}") from exc
+
+    def add(self, run_id: str, seq: int, payload: bytes) -> bool:
+        """Store one observation (durably, before it is published, sent now as far as re-sends are
+        concerned); False if already acknowledged or stored."""
+        with self._writing():
             row = self._db.execute("SELECT seq FROM acked WHERE run_id = ?", (run_id,)).fetchone()
             if row is not None and seq <= row[0]:
                 return False
-            added = self._db.execute("INSERT OR IGNORE INTO outbox (run_id, seq, payload) VALUES (?, ?, ?)",
-                                     (run_id, seq, bytes(payload))).rowcount == 1
+            added = self._db.execute("INSERT OR IGNORE INTO outbox (run_id, seq, payload, last_sent) VALUES "
+                                     "(?, ?, ?, ?)", (run_id, seq, bytes(payload), time.monotonic())).rowcount == 1
             excess = self._db.execute("SELECT COUNT(*) FROM outbox").fetchone()[0] - self.max_entries
             if excess > 0:
-                self._db.execute("DELETE FROM outbox WHERE id IN (SELECT id FROM outbox ORDER BY id LIMIT ?)", (excess,))
+                self._db.execute("DELETE FROM outbox WHERE id IN (SELECT id FROM outbox ORDER BY id LIMIT ?)",
+                                 (excess,))
                 self.dropped += excess
-                log.error("outbox %s full (%d entries): dropped the %d oldest unacknowledged observations",
-                          self.path, self.max_entries, excess)
+                log.error("outbox %s full (%d entries): dropped the %d oldest unacknowledged observations "
+                          "(given up: the mapper never gets them)", self.path, self.max_entries, excess)
             return added
 
-    def ack(self, run_id: str, acked_seq: int) -> int:
-        """The mapper committed every seq <= ``acked_seq`` of ``run_id``: forget them; returns how many."""
-        with self._lock, self._db:
+    def ack(self, run_id: str, acked_seq: int, above: Sequence[tuple[int, int]] = ()) -> int:
+        """The mapper stored every seq <= ``acked_seq`` of ``run_id`` (-1: none) and every one in the
+        ``above`` intervals ``[lo, hi]``: forget them; returns how many. Only ``acked_seq`` is kept
+        (`add` refuses what it covers): a seq in an interval that is stored again is acknowledged
+        again as a duplicate."""
+        with self._writing(), self._db:
             self._db.execute("BEGIN IMMEDIATE")
-            self._db.execute("INSERT INTO acked VALUES (?, ?) ON CONFLICT (run_id) DO UPDATE SET seq = "
-                             "MAX(seq, excluded.seq)", (run_id, acked_seq))
-            return self._db.execute("DELETE FROM outbox WHERE run_id = ? AND seq <= ?", (run_id, acked_seq)).rowcount
+            if acked_seq >= 0:
+                self._db.execute("INSERT INTO acked VALUES (?, ?) ON CONFLICT (run_id) DO UPDATE SET seq = "
+                                 "MAX(seq, excluded.seq)", (run_id, acked_seq))
+            removed = self._db.execute("DELETE FROM outbox WHERE run_id = ? AND seq <= ?", (run_id, acked_seq)).rowcount
+            for lo, hi in above:
+                removed += self._db.execute("DELETE FROM outbox WHERE run_id = ? AND seq BETWEEN ? AND ?",
+                                            (run_id, lo, hi)).rowcount
+            return removed
 
     def acked_seq(self, run_id: str) -> int:
         """The highest acknowledged seq of ``run_id`` (-1: none)."""
@@ -146,6 +198,26 @@ class Outbox:
                                     (-1 if limit is None else limit,)).fetchall()
         return [OutboxEntry(run, seq, payload) for run, seq, payload in rows]
 
+    def due(self, sent_before_s: float, limit: int) -> list[OutboxEntry]:
+        """At most ``limit`` unacknowledged observations last sent at or before ``sent_before_s``
+        (monotonic s), least recently sent first: no fixed set of entries takes every re-send."""
+        with self._lock:
+            rows = self._db.execute("SELECT run_id, seq, payload FROM outbox WHERE last_sent <= ? "
+                                    "ORDER BY last_sent, id LIMIT ?", (sent_before_s, limit)).fetchall()
+        return [OutboxEntry(run, seq, payload) for run, seq, payload in rows]
+
+    def mark_sent(self, entries: Sequence[OutboxEntry], at_s: float) -> None:
+        """``entries`` were published at ``at_s`` (monotonic s); one transaction."""
+        with self._writing(), self._db:
+            self._db.execute("BEGIN IMMEDIATE")
+            self._db.executemany("UPDATE outbox SET last_sent = ? WHERE run_id = ? AND seq = ?",
+                                 [(at_s, e.run_id, e.seq) for e in entries])
+
+    def mark_all_due(self) -> None:
+        """Every entry due for a re-send now (what a previous process left: its clock is not ours)."""
+        with self._writing():
+            self._db.execute("UPDATE outbox SET last_sent = ? WHERE last_sent > ?", (NEVER_SENT, NEVER_SENT))
+
 
 class OutboxPublisher:
     """Publishes a robot's observations from its `Outbox` until the mapper acknowledges them."""
@@ -161,12 +233,12 @@ class OutboxPublisher:
         self.acks = 0
         self.rejected_acks = 0
         self._fresh: queue.SimpleQueue[OutboxEntry | None] = queue.SimpleQueue()
-        self._sent_at: dict[tuple[str, int], float] = {(e.run_id, e.seq): float("-inf")
-                                                       for e in outbox.pending(RESEND_BATCH)}
-        """When this process last published each pending observation. What a previous process left is
-        due at once; any other one counts from when `_resend_stale` first sees it pending: `send`
-        stores an observation a moment before it hands it to the sender thread, and in between it
-        is fresh, not stale (counted as stale, it went out twice)."""
+        # What a previous process left is due at once; any other entry counts from when `Outbox.add`
+        # stored it: `send` stores an observation a moment before it hands it to the sender thread,
+        # and in between it is fresh, not stale (counted as stale, it went out twice).
+        outbox.mark_all_due()
+        self._store_failing = False
+        """The last `Outbox.mark_sent` failed (disk full): logged once, until one succeeds again."""
         self._ack_advanced_s = float("-inf")  # what a previous process left pending goes out at the first tick
         self._publisher = observation_publisher(session, robot_id)
         self._ack_sub = session.declare_subscriber(keys.ack_key(robot_id), self._on_ack)
@@ -174,8 +246,13 @@ class OutboxPublisher:
         self._thread.start()
 
     def send(self, run_id: str, seq: int, payload: bytes) -> None:
-        """Store ``payload`` (a `TerrainObservation` JSON) durably, then publish it from the sender thread."""
-        if self.outbox.add(run_id, seq, payload):
+        """Store ``payload`` (a `TerrainObservation` JSON) durably, then publish it from the sender thread.
+        Raises `OutboxError` when it cannot be stored."""
+        dropped = self.outbox.dropped
+        added = self.outbox.add(run_id, seq, payload)
+        if self.outbox.dropped > dropped:
+            DROPPED.inc(self.outbox.dropped - dropped, robot_id=self.robot_id)
+        if added:
             self._fresh.put(OutboxEntry(run_id, seq, bytes(payload)))
 
     def drain(self, timeout_s: float, abort: threading.Event | None = None) -> int:
@@ -206,15 +283,15 @@ class OutboxPublisher:
             log.warning("ignored acknowledgement: %s", exc)
             return
         self.acks += 1
-        removed = self.outbox.ack(ack.run_id, ack.acked_seq)
+        try:
+            removed = self.outbox.ack(ack.run_id, ack.acked_seq, ack.above)
+        except OutboxError as exc:  # the mapper acknowledges again; a full disk must not kill Zenoh's thread
+            log.error("acknowledgement of run %s not recorded: %s", ack.run_id, exc)
+            return
         if removed:
             self._ack_advanced_s = time.monotonic()
             ACKED.inc(removed, robot_id=self.robot_id)
             PENDING.set(len(self.outbox), robot_id=self.robot_id)
-
-    def _put(self, entry: OutboxEntry) -> None:
-        self._publisher.put(entry.payload)
-        self._sent_at[(entry.run_id, entry.seq)] = time.monotonic()
 
     def _run(self) -> None:
         stopping = False
@@ -222,7 +299,7 @@ class OutboxPublisher:
             try:
                 entry = self._fresh.get(timeout=self.tick_s)
                 while entry is not None:
-                    self._put(entry)
+                    self._publisher.put(entry.payload)
                     self.sent += 1
                     PUBLISHED.inc(robot_id=self.robot_id)
                     entry = self._fresh.get_nowait()
@@ -233,15 +310,22 @@ class OutboxPublisher:
             PENDING.set(len(self.outbox), robot_id=self.robot_id)
 
     def _resend_stale(self) -> None:
+        """Re-send the entries sent ``resend_after_s`` ago or longer, least recently sent first."""
         now = time.monotonic()
         if now - self._ack_advanced_s < self.resend_after_s:
             return
-        pending = self.outbox.pending(RESEND_BATCH)
-        if len(self._sent_at) > 2 * RESEND_BATCH:  # forget acknowledged ones
-            live = {(e.run_id, e.seq) for e in pending}
-            self._sent_at = {k: t for k, t in self._sent_at.items() if k in live}
-        for entry in pending:
-            if now - self._sent_at.setdefault((entry.run_id, entry.seq), now) >= self.resend_after_s:
-                self._put(entry)
-                self.resent += 1
-                RESENT.inc(robot_id=self.robot_id)
+        stale = self.outbox.due(now - self.resend_after_s, RESEND_BATCH)
+        if not stale:
+            return
+        for entry in stale:
+            self._publisher.put(entry.payload)
+        self.resent += len(stale)
+        RESENT.inc(len(stale), robot_id=self.robot_id)
+        try:
+            self.outbox.mark_sent(stale, now)
+        except OutboxError as exc:  # they go out again next tick; the robot's own send reports the disk
+            if not self._store_failing:
+                log.error("re-sent observations not marked as sent: %s", exc)
+            self._store_failing = True
+        else:
+            self._store_failing = False

@@ -48,7 +48,8 @@ from services.estimator.odometry import P_DISTANCE, P_X, P_Y, P_YAW, dead_reckon
 from services.estimator.pipeline import Estimator, log_reader_limits
 from services.estimator.profile import WHEELS, RobotProfile
 from services.estimator.windows import WindowConfig
-from services.estimator.outbox import Outbox, OutboxPublisher
+from services.estimator.outbox import Outbox, OutboxError, OutboxPublisher
+from services.mapper.plausibility import check_plausible
 from services.metrics import REGISTRY
 
 log = logging.getLogger(__name__)
@@ -271,7 +272,9 @@ class RobotRun:
         return out
 
     def observation(self, window: WindowFeatures) -> TerrainObservation | None:
-        """The wire observation of one window, or None (counted) if its figures are not physical."""
+        """The wire observation of one window, or None (counted) if its figures are not physical: the
+        schema's bounds and the mapper's own plausibility check (`check_plausible`, e.g. braking
+        downhill gives a C_r below its -0.2), so no seq is spent on an observation the mapper refuses."""
         if self.classifier is None:
             label, probabilities, method = UNKNOWN, {UNKNOWN: 1.0}, "none"
         else:
@@ -292,7 +295,8 @@ class RobotRun:
                 classifier_method=method, observer=self._observer, geometry=self._geometry,
                 spectrum_freq_hz=freq, spectrum_psd=psd,
             )
-        except ValueError as exc:
+            check_plausible(obs)
+        except ValueError as exc:  # a WireError of check_plausible is one too
             self.windows_rejected += 1
             log.warning("window %.2f-%.2f s not published: %s", window.t_start_s, window.t_end_s, exc)
             return None
@@ -438,16 +442,16 @@ def serve(
                 metrics.chunk(time_s)
                 if len(time_s):
                     pacer.wait_until(float(time_s[-1]))
-        except ValueError as exc:  # a bad log or chunk: say so on the status key, then fail
+            send(run.finish())
+        except (ValueError, OutboxError) as exc:  # a bad log or chunk, an unwritable outbox: say so on the status key
             send([run.status("error", str(exc))])
             raise
-        send(run.finish())
         detail = "stopped" if stop.is_set() else "mission complete"
         send([run.status("finished", detail)])
         pending = sender.drain(drain_timeout_s, abort)
         log.info("run %s finished (%s): %s, %d windows rejected; observations sent %d, re-sent %d, "
-                 "%d pending", run.config.run_id, detail, counts, run.windows_rejected, sender.sent,
-                 sender.resent, pending)
+                 "%d pending, %d dropped (outbox full)", run.config.run_id, detail, counts, run.windows_rejected,
+                 sender.sent, sender.resent, pending, outbox.dropped)
     finally:
         token.undeclare()
         for publisher in publishers.values():

@@ -4,9 +4,11 @@
 ``(robot_id, run_id, seq)``: each run keeps the exact set of seqs it applied (`Progress`: every seq
 up to ``last_seq`` plus a few intervals above it), so a seq applied before is a duplicate and changes
 nothing, while one that arrives late (recovered from a robot's cache or re-sent from its outbox after
-a later one got through) is still applied. ``last_seq`` is what the mapper acknowledges: every seq up
-to it is in the map. It returns exactly what changed, which `services.mapper.store` writes in one
-transaction. No disk or network here.
+a later one got through) is still applied. The mapper acknowledges ``last_seq`` (every seq up to it
+is in the map) and the intervals above it, so a robot can forget whatever is stored whatever gaps
+remain. A seq the mapper refused for good (implausible, too many labels) is marked consumed like an
+applied one, so it never blocks the acknowledgements after it. It returns exactly what changed,
+which `services.mapper.store` writes in one transaction. No disk or network here.
 """
 
 from __future__ import annotations
@@ -104,8 +106,11 @@ class BatchResult:
     (and, all but the ``discarded`` ones, its cells). ``discarded``: applied ones dead-reckoned beyond
     the drift limit, so placed in no cell. ``label_overflow``: observations refused because their
     labels would take the map past `MAX_LABELS` terrains; like the applied ones they are marked in
-    ``progress`` and acknowledged, because re-sending cannot make them fit. ``labels_grew``: the
-    map's label list has new entries, to be stored."""
+    ``progress`` and acknowledged, because re-sending cannot make them fit (so are the ``refused``
+    keys `MapState.apply_batch` is given). ``labels_grew``: the map's label list has new entries, to
+    be stored. ``progress``: runs whose progress changed (stored, then acknowledged);
+    ``acknowledge``: runs a duplicate came for, acknowledged though nothing changed: a duplicate is a
+    robot still holding what is stored, whose acknowledgement was lost (perhaps long ago)."""
 
     applied: list[ObservationKey] = field(default_factory=list)
     duplicates: int = 0
@@ -116,6 +121,7 @@ class BatchResult:
     groups: set[GroupKey] = field(default_factory=set)
     runs: set[str] = field(default_factory=set)
     progress: set[tuple[str, str]] = field(default_factory=set)
+    acknowledge: set[tuple[str, str]] = field(default_factory=set)
 
     def merge(self, other: "BatchResult") -> None:
         """Fold a later batch into this one (the mapper publishes several batches as one update)."""
@@ -128,6 +134,7 @@ class BatchResult:
         self.groups |= other.groups
         self.runs |= other.runs
         self.progress |= other.progress
+        self.acknowledge |= other.acknowledge
 
 
 class QueryError(ValueError):
@@ -176,9 +183,12 @@ class MapState:
         self.observations_applied = 0
         self.update_seq = 0
 
-    def apply_batch(self, observations: Sequence[TerrainObservation], now_unix_s: float
-                    ) -> BatchResult:
+    def apply_batch(self, observations: Sequence[TerrainObservation], now_unix_s: float,
+                    refused: Sequence[ObservationKey] = ()) -> BatchResult:
         """Fuse each new observation; duplicates (by robot, run, seq) are skipped and counted.
+        ``refused``: observations the mapper refused for good whose identity is trustworthy (well
+        formed, sent on their own robot's key): their seqs are marked consumed, not applied, so they
+        are acknowledged (a re-send would be refused again) and never block the seqs after them.
 
         Progress goes observation by observation; run statistics group by group, in batch order (the
         same sums as one by one); the map itself is updated for the whole batch at once
@@ -193,11 +203,19 @@ class MapState:
                 prog = progress[key] = Progress()
             elif prog.contains(obs.seq):
                 result.duplicates += 1
+                result.acknowledge.add(key)
                 continue
             prog.add(obs.seq)
             prog.last_applied_unix_s = now_unix_s
             result.progress.add(key)
             accepted.append((obs, prog))
+        for robot_id, run_id, seq in refused:
+            prog = progress.setdefault((robot_id, run_id), Progress())
+            if prog.contains(seq):
+                result.acknowledge.add((robot_id, run_id))
+            else:
+                prog.add(seq)
+                result.progress.add((robot_id, run_id))
         if not accepted:
             return result
         weights = drift_weights(np.array([obs.distance_since_fix_m for obs, _ in accepted]),

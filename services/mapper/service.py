@@ -21,8 +21,13 @@
   on a slow 2-core machine one query took 20-40 ms, and the ingest benchmark's publish-to-visible
   latency was 33-60 ms median, 134-284 ms p99; answered by the worker, 17-35 ms and 72-136 ms.
 - With each map update the mapper acknowledges, per robot and run, the seq up to which everything
-  is stored (`ObservationAck` on ``rollmap/map/ack/{robot_id}``), and repeats that every
-  `ACK_REPEAT_S` for live robots, so an outbox that was cut off learns where to resume.
+  is stored and the stored intervals above it (`ObservationAck` on ``rollmap/map/ack/{robot_id}``),
+  so a gap that never fills blocks nothing; it acknowledges a run again whenever a duplicate of it
+  comes (that robot lost the acknowledgement), and repeats the acknowledgements of live robots every
+  `ACK_REPEAT_S`, so an outbox that was cut off learns where to resume. An observation refused for
+  good whose identity is trustworthy (implausible, yet well formed on its own robot's key) is
+  acknowledged like a stored one: a re-send would be refused again, and left unacknowledged it was
+  re-sent forever.
 - A commit that fails (disk full, file unwritable) is logged as an error, counted, and not
   acknowledged; the in-memory map is reloaded from the database, so it holds only what is stored
   and the robots' outboxes re-send the rest. The next batch tries again. A batch whose fusion
@@ -64,13 +69,14 @@ from schemas.map import (
     GRID_LAYER_PATTERN,
     Bbox,
     DriftSettings,
+    MAX_ACK_INTERVALS,
     ErrorReply,
     FleetStats,
     ObservationAck,
     RobotIngest,
 )
 from schemas.robot import TerrainObservation, check_key_robot
-from services.mapper.mapstate import BatchResult, MapState, QueryError
+from services.mapper.mapstate import BatchResult, MapState, ObservationKey, QueryError
 from services.mapper.plausibility import check_plausible
 from services.mapper.store import MapStore, StoreError
 from services.metrics import REGISTRY, Registry
@@ -84,7 +90,9 @@ _decode_observation = FastDecoder(TerrainObservation)
 ACK_REPEAT_S = 1.0
 """Acknowledgements of live robots are published again this often (a cut-off robot missed them)."""
 ACK_REPEAT_WINDOW_S = 3600.0
-"""Only runs applied to within this long are re-acknowledged (bounds the repeats per robot)."""
+"""Only runs acknowledged within this long (monotonic seconds of this process) are acknowledged
+again every `ACK_REPEAT_S` (bounds the repeats per robot); an older one is acknowledged when a
+duplicate of it comes. Monotonic, so a wall-clock step cannot stop or flood the repeats."""
 INBOX_SAMPLES = 16384
 """Observation samples Zenoh holds for the worker (~20 MB at most; full: Zenoh waits, nothing is lost)."""
 QUERY_INBOX = 1024
@@ -198,6 +206,8 @@ class MapperService:
         self._unpublished = BatchResult()
         """Committed batches not yet in a map update or an acknowledgement (worker thread only)."""
         self._next_publish = 0.0
+        self._acked_at: dict[tuple[str, str], float] = {}
+        """Monotonic time each (robot, run) was last acknowledged for a batch (worker thread only)."""
 
     # ---- lifecycle -----------------------------------------------------------------------------
 
@@ -251,8 +261,11 @@ class MapperService:
             else:
                 self.alive.discard(robot_id)
 
-    def decode(self, key: str, payload: bytes) -> TerrainObservation | None:
-        """The observation, or None after counting why it was refused."""
+    def decode(self, key: str, payload: bytes, refused: list[ObservationKey] | None = None
+               ) -> TerrainObservation | None:
+        """The observation, or None after counting why it was refused. One refused only as
+        implausible is well formed and on its own robot's key, so its (robot, run, seq) is
+        trustworthy: it goes into ``refused``, to be marked consumed and acknowledged."""
         try:
             try:
                 keys.parse_robot_key(key)  # a bad key is refused before its payload is parsed
@@ -260,7 +273,12 @@ class MapperService:
                 raise WireError("bad_key", str(exc), "key") from exc
             obs = _decode_observation(payload)
             check_key_robot(key, "observation", obs)
-            check_plausible(obs)
+            try:
+                check_plausible(obs)
+            except WireError:
+                if refused is not None:
+                    refused.append((obs.robot_id, obs.run_id, obs.seq))
+                raise
             return obs
         except WireError as exc:
             self.rejected.inc(reason=exc.reason)
@@ -287,7 +305,8 @@ class MapperService:
                     self.apply_items(items)
                     settle_heap()
                 self._answer_queries()
-                if self._unpublished.progress and (stopping or time.monotonic() >= self._next_publish):
+                due = self._unpublished.progress or self._unpublished.acknowledge
+                if due and (stopping or time.monotonic() >= self._next_publish):
                     self._publish_committed()
                 if time.monotonic() >= next_repeat:
                     self._repeat_acks()
@@ -309,8 +328,10 @@ class MapperService:
         t0 = time.perf_counter()
         self.pending = len(items)
         self.queue_depth.set(self.pending)
+        refused: list[ObservationKey] = []
         try:
-            result = self._fuse_and_commit([obs for obs in (self.decode(k, p) for k, p in items) if obs is not None])
+            decoded = [obs for obs in (self.decode(k, p, refused) for k, p in items) if obs is not None]
+            result = self._fuse_and_commit(decoded, refused)
         finally:
             self.pending = 0
             self.queue_depth.set(0)
@@ -328,11 +349,13 @@ class MapperService:
         self.batch_observations.observe(len(items))
         return result
 
-    def _fuse_and_commit(self, observations: list[TerrainObservation]) -> BatchResult | None:
-        """The batch fused into the map and stored; None when either failed (logged, counted, and
-        the map reloaded from the database, so it holds only what is stored)."""
+    def _fuse_and_commit(self, observations: list[TerrainObservation], refused: list[ObservationKey]
+                         ) -> BatchResult | None:
+        """The batch fused into the map and stored (with the ``refused`` seqs marked consumed); None
+        when either failed (logged, counted, and the map reloaded from the database, so it holds
+        only what is stored)."""
         try:
-            result = self.state.apply_batch(observations, time.time())
+            result = self.state.apply_batch(observations, time.time(), refused)
         except Exception:
             log.exception("fusing a batch of %d observations failed; not stored, not acknowledged", len(observations))
             self.rejected.inc(len(observations), reason="internal_error")
@@ -354,8 +377,11 @@ class MapperService:
         committed, self._unpublished = self._unpublished, BatchResult()
         for message in self.state.update_payloads(committed, time.time()):
             self._updates.put(message)
-        self._publish_acks(self._ack_messages(committed.progress))
-        self._next_publish = time.monotonic() + PUBLISH_INTERVAL_S
+        runs = committed.progress | committed.acknowledge
+        self._publish_acks(self._ack_messages(runs))
+        now = time.monotonic()
+        self._acked_at.update(dict.fromkeys(runs, now))
+        self._next_publish = now + PUBLISH_INTERVAL_S
 
     def _commit_failed(self, exc: sqlite3.Error, result: BatchResult) -> None:
         """Forget the uncommitted batch: reload the map from the database; nothing is acknowledged."""
@@ -372,14 +398,18 @@ class MapperService:
                                      tile_size_cells=self.settings.tile_size_cells)
 
     def _ack_messages(self, progress_keys) -> list[tuple[str, bytes]]:
+        """Per run: ``last_seq`` and the intervals above it, `MAX_ACK_INTERVALS` per message (none
+        for a run of which nothing is stored)."""
         now = time.time()
         out = []
         for robot, run in sorted(progress_keys):
             prog = self.state.progress[(robot, run)]
-            if prog.last_seq >= 0:
-                out.append((keys.ack_key(robot), ObservationAck(
-                    robot_id=robot, run_id=run, acked_seq=prog.last_seq, missing=prog.missing,
-                    time_unix_s=now).to_json_bytes()))
+            above = [tuple(interval) for interval in prog.above]
+            for start in range(0, max(1, len(above)), MAX_ACK_INTERVALS):
+                if prog.last_seq >= 0 or above:
+                    out.append((keys.ack_key(robot), ObservationAck(
+                        robot_id=robot, run_id=run, acked_seq=prog.last_seq, missing=prog.missing,
+                        time_unix_s=now, above=tuple(above[start : start + MAX_ACK_INTERVALS])).to_json_bytes()))
         return out
 
     def _publish_acks(self, acks: list[tuple[str, bytes]]) -> None:
@@ -387,14 +417,14 @@ class MapperService:
             self.session.put(key, body, congestion_control=zenoh.CongestionControl.BLOCK)
 
     def _repeat_acks(self) -> None:
-        """Acknowledge again the recent runs of live robots (what they missed while cut off)."""
+        """Acknowledge again the runs of live robots acknowledged within `ACK_REPEAT_WINDOW_S` (what
+        they missed while cut off); older ones are forgotten here."""
         if self.store_error is not None:
             return
-        horizon = time.time() - ACK_REPEAT_WINDOW_S
+        horizon = time.monotonic() - ACK_REPEAT_WINDOW_S
+        self._acked_at = {k: t for k, t in self._acked_at.items() if t >= horizon}
         alive = self._alive_now()
-        recent = [k for k, p in self.state.progress.items()
-                  if k[0] in alive and (p.last_applied_unix_s or 0.0) >= horizon]
-        self._publish_acks(self._ack_messages(recent))
+        self._publish_acks(self._ack_messages(k for k in self._acked_at if k[0] in alive))
 
     def _alive_now(self) -> set[str]:
         with self._alive_lock:
@@ -489,12 +519,12 @@ def run_mapper(settings: MapperSettings, config: zenoh.Config) -> int:
     """Run until SIGINT/SIGTERM (also while it still waits for the router: 0 then); closes the session
     and the database cleanly. Returns 2 at once when the database cannot be the map (not SQLite,
     another program's or kind's file, a corrupt one, another resolution) or the settings are impossible."""
-    from services.zenoh_config import OpenInterrupted, open_session
+    from services.zenoh_config import OpenInterrupted, init_zenoh_log, open_session
 
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    zenoh.init_log_from_env_or("error")
+    init_zenoh_log("error")
     try:
         session = open_session(config, stop)
     except OpenInterrupted as exc:  # Ctrl-C before any router answered: the map was not even opened

@@ -5,6 +5,17 @@ update counter are written in the same transaction, so after a crash (even SIGKI
 holds either all of a batch or none of it: on restart the mapper reloads it, treats every seq at or
 below the stored one as a duplicate, and so loses nothing it stored and counts nothing twice.
 
+``synchronous=FULL``: each commit is fsynced (its WAL frames) before `MapStore.commit` returns, and
+only then does the mapper acknowledge the batch, on which the robots delete it from their outboxes.
+With ``NORMAL`` a WAL commit reaches the disk only at the next checkpoint: a power cut (not a
+process crash) lost batches already acknowledged, which no robot held any more, and a run whose
+stored seqs went back left a gap below everything acknowledged after it. It costs one fsync per
+batch: on an ext4 virtual disk, successive commits of 1000 seeded observations (~800 cells) took a
+median 7.1 ms against 5.0 ms with ``NORMAL`` (~2 us per observation), and of 70 (the paced ingest
+benchmark's batches) 0.6 against 0.3 ms, with a p99 of 2.9 against 10 ms (the commits that ran a
+checkpoint; why FULL's are shorter was not analysed). A disk whose fsyncs stall adds its stalls to
+every batch, not only to the checkpoints.
+
 Tables: ``meta(key, value)`` (resolution, tile size, prior, update_seq, applied count), ``cells``
 (one row per cell; evidence and robots as JSON), ``progress(robot_id, run_id, last_seq, ..., above)``
 (``above``: JSON intervals of seqs applied beyond the contiguous ``last_seq``),
@@ -71,7 +82,7 @@ class MapStore:
             os.close(self._owner)
             raise
         self.db.execute("PRAGMA journal_mode=WAL")
-        self.db.execute("PRAGMA synchronous=NORMAL")
+        self.db.execute("PRAGMA synchronous=FULL")
         self.db.executescript(SCHEMA)
         columns = {row[1] for row in self.db.execute("PRAGMA table_info(progress)")}
         if "above" not in columns:  # a map written before out-of-order seqs were kept

@@ -1,7 +1,8 @@
 """The mapper's disk fills up mid-run (a real ENOSPC: its database lives on a 16 MiB tmpfs (room for SQLite's WAL) the test
 mounts, then fills with a filler file). The mapper must say so loudly, stay up, stop acknowledging
 what it could not commit, keep everything it had stored, and catch up from the robots' outboxes once
-space is back."""
+space is back. The robot's disk fills too: `rollmap robot` stops with one line naming its outbox and
+an error status."""
 
 from __future__ import annotations
 
@@ -13,7 +14,9 @@ import time
 import pytest
 import zenoh
 
+from rollmap.supervisor import rollmap_command
 from schemas import keys
+from schemas.robot import RobotStatus
 from services.mapper.client import query_json
 from services.mapper.synthetic import seeded_drive
 from services.zenoh_config import client_config
@@ -81,3 +84,31 @@ def test_disk_full_stops_acks_keeps_stored_and_recovers(service_children, tmp_pa
     mapper.stop()
     assert stored_progress(db) == {("df", "df-run"): (count - 1, count, [])}
     assert_same_map(stored_cells(db), reference_cells(seeded_drive("df", "df-run", count, 5)))
+
+
+def test_a_full_disk_under_the_robots_outbox_is_one_line_naming_it_and_an_error_status(
+        service_children, tmp_path, free_port, small_disk):
+    """`rollmap robot` whose outbox's disk fills mid-run (200 KB left after the filler) stops with
+    exit 2 and one line naming the outbox and SQLite's reason, and says so on its status key, instead
+    of a traceback that named no file."""
+    _, endpoint = start_router(service_children, tmp_path, free_port)
+    _fill(small_disk)
+    filler = small_disk / "filler"
+    os.truncate(filler, filler.stat().st_size - 200 * 1024)
+    outbox = small_disk / "r1.sqlite"
+    statuses: list[RobotStatus] = []
+    with zenoh.open(client_config(endpoint)) as session:
+        sub = session.declare_subscriber(keys.robot_key("r1", "status"), lambda s: statuses.append(
+            RobotStatus.model_validate_json(s.payload.to_bytes())))
+        time.sleep(0.5)
+        done = subprocess.run(rollmap_command("robot", "--id", "r1", "--source", "sim", "--seed", "3", "--duration",
+                                              "600", "--time-scale", "0", "--outbox", str(outbox), "--connect",
+                                              endpoint, "--drain-timeout", "1"),
+                              capture_output=True, text=True, timeout=120)
+        time.sleep(0.5)
+        sub.undeclare()
+    assert done.returncode == 2, done.stderr[-3000:]
+    assert "Traceback" not in done.stdout + done.stderr
+    assert done.stdout.splitlines() == [f"rollmap robot: outbox {outbox}: database or disk is full"]
+    assert statuses[-1].state == "error" and statuses[-1].detail == f"outbox {outbox}: database or disk is full"
+    assert statuses[-1].observations_published >= 1  # it filled mid-run, not at the start

@@ -39,7 +39,10 @@ def _malformed(base: dict, rng: random.Random, n: int):
         (lambda: text.replace('"cr": ', '"cr": NaN, "x": ', 1).encode(), {"bad_json", "schema"}),
         (lambda: variant(speed_mps=float("inf")).replace(b"Infinity", b"1e999"), {"schema", "bad_json"}),
         (lambda: variant(cr=50.0), {"schema"}),
-        (lambda: variant(path_odom_m=[[0.0, 0.0], [1000.0, 0.0]], t_end_s=base["t_start_s"] + 0.05), {"implausible"}),
+        # a run of its own: a well-formed implausible observation consumes its seq (acknowledged, since a
+        # re-send would be refused again), so one with the valid drive's run and seq would take its place
+        (lambda: variant(run_id="fz-jumps", path_odom_m=[[0.0, 0.0], [1000.0, 0.0]], t_end_s=base["t_start_s"] + 0.05),
+         {"implausible"}),
         (lambda: variant(surprise=1), {"schema"}),
         (lambda: variant(schema_version=2), {"schema"}),
         (lambda: variant(seq=-1), {"schema"}),

@@ -3,12 +3,14 @@ a restart of the robot process; and its publisher, which re-sends only what is s
 
 from __future__ import annotations
 
+import sqlite3
 import time
 
 import zenoh
 
 from schemas import keys
-from services.estimator.outbox import Outbox, OutboxPublisher
+from services.estimator.outbox import RESEND_BATCH, Outbox, OutboxPublisher
+from services.sqlite_file import OUTBOX_APPLICATION_ID
 from services.zenoh_config import client_config
 
 from stack import start_router
@@ -70,3 +72,56 @@ def test_publisher_resends_only_stale_observations(service_children, tmp_path, f
     late = [(t - t0, body) for t, body in received if body == b"stored, not yet handed over"]
     assert len(late) == 1 and resend_after_s <= late[0][0] < 1.6, late
     assert sender.resent == 3  # the first one went out again with it, 1 s after its first re-send
+
+
+def test_resends_reach_every_pending_entry_however_many_wait(service_children, tmp_path, free_port):
+    """1200 entries wait, 2.4 times RESEND_BATCH, and no acknowledgement comes: re-sends go least
+    recently sent first, so each of them goes out within the first ticks and again after
+    ``resend_after_s``. Before, every tick took the 500 lowest ids, and the 700 others (newer runs'
+    lost observations) were never re-sent."""
+    _, endpoint = start_router(service_children, tmp_path, free_port)
+    count = 1200
+    assert count > 2 * RESEND_BATCH
+    box = Outbox(tmp_path / "r1.outbox")
+    for seq in range(count):
+        box.add("run-a" if seq < 600 else "run-b", seq, b"%d" % seq)
+    received: list[tuple[float, int]] = []
+    with zenoh.open(client_config(endpoint)) as session:
+        sub = session.declare_subscriber(keys.robot_key("r1", "observation"),
+                                         lambda s: received.append((time.monotonic(), int(s.payload.to_bytes()))))
+        time.sleep(0.5)
+        t0 = time.monotonic()
+        sender = OutboxPublisher(session, "r1", box, resend_after_s=1.0, tick_s=0.05)
+        time.sleep(1.6)
+        sender.close()
+        sub.undeclare()
+    box.close()
+    first = {seq for t, seq in received if t - t0 < 0.8}  # what a previous process left: all due at once
+    assert first == set(range(count))
+    again = [seq for t, seq in received if t - t0 >= 0.8]
+    assert sorted(again) == list(range(count))  # once more each, 1 s after its first re-send
+
+
+def test_an_outbox_written_before_last_sent_opens_and_its_entries_are_due(tmp_path):
+    """An outbox file of the layout before ``last_sent`` (its own application id, the old table) gets
+    the column, 0 for every entry, and keeps its entries and acknowledgements."""
+    path = tmp_path / "old.outbox"
+    with sqlite3.connect(path) as db:
+        db.execute(f"PRAGMA application_id = {OUTBOX_APPLICATION_ID}")
+        db.executescript("""
+            CREATE TABLE outbox (id INTEGER PRIMARY KEY AUTOINCREMENT, run_id TEXT NOT NULL, seq INTEGER NOT NULL,
+                                 payload BLOB NOT NULL, UNIQUE (run_id, seq));
+            CREATE TABLE acked (run_id TEXT PRIMARY KEY, seq INTEGER NOT NULL);
+            INSERT INTO outbox (run_id, seq, payload) VALUES ('run-a', 3, x'01'), ('run-a', 4, x'02');
+            INSERT INTO acked VALUES ('run-a', 2);""")
+    db.close()
+    box = Outbox(path)
+    assert [(e.seq, e.payload) for e in box.due(0.0, 10)] == [(3, b"\x01"), (4, b"\x02")]
+    assert box.acked_seq("run-a") == 2
+    assert box.add("run-a", 5, b"\x03") and not box.add("run-a", 2, b"acked")
+    assert [e.seq for e in box.due(0.0, 10)] == [3, 4]  # seq 5 was just stored: sent now, not due
+    assert box.ack("run-a", -1, [(4, 5)]) == 2 and [e.seq for e in box.pending()] == [3]
+    box.close()
+    box = Outbox(path)
+    assert [e.seq for e in box.pending()] == [3]
+    box.close()

@@ -1,6 +1,7 @@
 """What the mapper does at its limits: torques too large for its sums, more terrains than the map
-holds, a restart with labels that carry no evidence, an observation beyond the drift limit, and a
-batch whose fusion fails. Pure `MapState` and a real `MapStore` on a SQLite file, plus the worker's
+holds, a restart with labels that carry no evidence, an observation beyond the drift limit, a
+batch whose fusion fails, an implausible observation (consumed and acknowledged) and a run with more
+gaps than one acknowledgement lists. Pure `MapState` and a real `MapStore` on a SQLite file, plus the worker's
 own batch path (`MapperService.apply_items`, which needs no Zenoh session), each with its own
 metrics registry."""
 
@@ -14,10 +15,11 @@ import pytest
 
 from schemas import keys
 from schemas.base import MAX_LABELS, WireError, decode_json
-from schemas.map import DriftSettings, MapMeta
+from schemas.map import MAX_ACK_INTERVALS, DriftSettings, MapMeta, ObservationAck
 from schemas.robot import MAX_WHEEL_TORQUE_NM, TerrainObservation
 from services.mapper.grid import TerrainGrid
 from services.mapper.mapstate import MapState
+from services.mapper.plausibility import MIN_CR
 from services.mapper.service import MapperService, MapperSettings
 from services.mapper.store import MapStore
 from services.mapper.synthetic import synthetic_observation
@@ -173,5 +175,50 @@ def test_a_batch_whose_fusion_fails_is_counted_not_stored_and_the_worker_goes_on
         monkeypatch.setattr(TerrainGrid, "fuse", real_fuse)
         assert service.apply_items([(key, second.to_json_bytes())]).applied == [("r1", "run-a", 1)]
         assert service.fleet_stats().observations_applied == 2 and service.state.grid.cell_count == 2
+    finally:
+        service.store.close()
+
+
+def test_an_implausible_observation_is_consumed_and_acknowledged_with_the_intervals_above(tmp_path: Path):
+    """Seq 1's C_r is below MIN_CR: refused (counted implausible), yet its seq is consumed, stored,
+    and acknowledged, so seqs 0-2 are acknowledged as one contiguous run while seq 4 beyond the gap
+    at 3 is acknowledged as the interval [4, 4]. A re-send of seq 1 is refused again and has its run
+    acknowledged again (it is a duplicate of a consumed seq)."""
+    key = keys.robot_key("r1", "observation")
+    db = tmp_path / "map.sqlite"
+    service = MapperService(None, MapperSettings(db_path=str(db)), registry=Registry())
+    try:
+        payloads = {seq: synthetic_observation("r1", "run-a", seq, [(seq * 1.0, 0.1)], label="sand",
+                                               cr=MIN_CR - 0.05 if seq == 1 else 0.1).to_json_bytes()
+                    for seq in (0, 1, 2, 4)}
+        result = service.apply_items([(key, body) for body in payloads.values()])
+        assert [seq for _, _, seq in result.applied] == [0, 2, 4]
+        assert dict(service.rejected.values()) == {(("reason", "implausible"),): 1.0}
+        (ack,) = [decode_json(ObservationAck, body) for _, body in service._ack_messages(result.progress)]
+        assert (ack.acked_seq, ack.above, ack.missing) == (2, ((4, 4),), 1)
+        again = service.apply_items([(key, payloads[1])])
+        assert again.applied == [] and again.acknowledge == {("r1", "run-a")}
+        assert dict(service.rejected.values())[(("reason", "implausible"),)] == 2.0
+    finally:
+        service.store.close()
+    reopened = MapStore(db)
+    try:
+        progress = reopened.load(0.25, DRIFT).progress[("r1", "run-a")]
+        assert (progress.last_seq, progress.observations, progress.above) == (2, 3, [[4, 4]])
+    finally:
+        reopened.close()
+
+
+def test_a_run_with_more_gaps_than_one_ack_holds_is_acknowledged_in_several(tmp_path: Path):
+    """Seq 0 and every even seq up to 2 * 150 missing: 150 intervals above acked_seq -1, in
+    ceil(150 / MAX_ACK_INTERVALS) messages that together cover every stored seq."""
+    service = MapperService(None, MapperSettings(db_path=str(tmp_path / "map.sqlite")), registry=Registry())
+    try:
+        service.state.apply_batch([synthetic_observation("r1", "run-a", 2 * k + 1, [(k * 1.0, 0.1)], label="sand",
+                                                         cr=0.1) for k in range(150)], 1.0)
+        acks = [decode_json(ObservationAck, body) for _, body in service._ack_messages([("r1", "run-a")])]
+        assert len(acks) == math.ceil(150 / MAX_ACK_INTERVALS) == 3
+        assert all(a.acked_seq == -1 and a.missing == 150 for a in acks)
+        assert [lo for a in acks for lo, hi in a.above if lo == hi] == [2 * k + 1 for k in range(150)]
     finally:
         service.store.close()

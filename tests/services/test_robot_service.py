@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import collections
+import dataclasses
+import json
 import math
 import time
 
@@ -11,10 +13,13 @@ import numpy as np
 import pytest
 
 from rollmap.supervisor import Child, rollmap_command, wait_until
+from schemas.base import WireError
 from schemas.robot import Pose, RobotStatus, TerrainObservation, TorqueBatch
 from services.estimator.fleet_missions import lawnmower_mission
+from services.estimator.pipeline import Estimator
 from services.estimator.profile import load_profile
-from services.estimator.service import RobotConfig, RobotRun, sim_chunks
+from services.estimator.service import MAPPING_WINDOWS, RobotConfig, RobotRun, sim_chunks
+from services.mapper.plausibility import MAX_CR, MIN_CR, check_plausible
 from services.estimator.twin import Twin, straight_mission
 from services.metrics import parse_text
 
@@ -78,6 +83,29 @@ def test_poses_torques_and_status_follow_the_run(tar_road_run):
     assert cruise.mean() == pytest.approx(TAR_ROAD_CR * 0.075 * 52.97, rel=0.1)
     assert statuses[0].state == "starting" and {"driving", "idle"} <= {s.state for s in statuses}
     assert statuses[-1].samples_processed > 0
+
+
+def test_a_window_the_mapper_would_refuse_is_not_published_and_spends_no_seq():
+    """Braking downhill gives a C_r of -0.26: inside the schema's [-1, 2], below the mapper's
+    plausible MIN_CR. The robot runs the mapper's own check (`check_plausible`) before it gives the
+    window a seq, so it counts the window as rejected and the next one takes that seq; published, it
+    was refused by the mapper and, never acknowledged, blocked every later acknowledgement."""
+    profile = load_profile()
+    twin = Twin(profile, straight_mission(0.4, distance_m=4.0), world="tar_road", seed=3)
+    estimator = Estimator(profile, window_config=MAPPING_WINDOWS)
+    windows = [w for chunk in sim_chunks(twin, 100) for w in estimator.feed(*chunk).windows]
+    windows += estimator.finish()
+    assert len(windows) >= 2 and MIN_CR <= windows[0].cr <= MAX_CR
+    doc = json.loads(RobotRun(profile, RobotConfig("r1", "probe"), None).observation(windows[0]).to_json_bytes())
+    valid = TerrainObservation.model_validate_json(json.dumps({**doc, "cr": -0.26}))  # the schema takes it
+    with pytest.raises(WireError, match=r"cr -0.26 is outside \[-0.2, 1\]"):
+        check_plausible(valid)
+    run = RobotRun(profile, RobotConfig("r1", "run-a"), None)
+    downhill = dataclasses.replace(windows[0], cr=-0.26)
+    assert run.observation(downhill) is None and run.windows_rejected == 1
+    published = [run.observation(w) for w in windows]
+    assert [o.seq for o in published] == list(range(len(windows)))  # seq 0 was not spent on the refused one
+    assert run.observations_published == len(windows)
 
 
 def test_lawnmower_lanes_stay_inside_the_strip():

@@ -54,6 +54,9 @@ REFUSAL_CHECK_S = 1.0
 """How often `open_session`, while it waits, checks whether the router is up but refuses the session."""
 TCP_CHECK_TIMEOUT_S = 0.5
 """Connect timeout of that check's TCP probe of each router endpoint."""
+REFUSAL_FAST_S = 2.0
+"""A probe open refused sooner than this was refused by the router (0.00-0.01 s on loopback); one
+that fails only later timed out in the handshake (10 s): the router stalled, not refused."""
 CONFIG_LOG_TARGET = "zenoh::api::session"
 """The Zenoh log target under which `zenoh.open` logs its whole Config at DEBUG, a client's
 password included (``usrpwd: UsrPwdConf { user: Some("mapper"), password: Some("...") }``)."""
@@ -279,15 +282,18 @@ def _refusal_warning(config: zenoh.Config) -> str:
         why = f"without credentials: a secured router needs --zenoh-credentials FILE (or ${CREDENTIALS_ENV})"
     else:
         why = (f"as user {user!r}: check its credentials file (--zenoh-credentials or ${CREDENTIALS_ENV}) "
-               f"against the router's --zenoh-users file")
-    return (f"the router at {_router_endpoints(config)} accepts connections but refuses this session {why}; "
-            f"still waiting, in case the router restarts with new users")
+               f"against the router's --zenoh-users file; a router without --zenoh-users refuses every "
+               f"session with credentials")
+    return (f"the router at {_router_endpoints(config)} accepts connections but refuses this session {why} "
+            f"(or that endpoint is no Zenoh router); still waiting, in case the router restarts with new users")
 
 
 def _watch_for_refusal(config: zenoh.Config, finished: threading.Event) -> None:
     """Until ``finished``: every `REFUSAL_CHECK_S`, if a router endpoint accepts TCP connections, try
-    one open with the same credentials that fails at once instead of waiting; refused there means
-    the router is up and refuses the session, logged once as a WARNING; accepted, the waiting open
+    one open with the same credentials that fails at once instead of waiting; refused within
+    `REFUSAL_FAST_S` means the router is up and refuses the session, logged once as a WARNING (a
+    probe that fails only after Zenoh's own handshake timeout met a router that did not answer, or
+    a port that is no Zenoh: that says nothing about credentials, and the watch goes on); accepted, the waiting open
     gets in at its next retry, and the watch ends. The probe is a plain client (no listener of its
     own to clash with a peer config's, no multicast). Runs in its own daemon thread: name resolution
     and the probe may block (a silent host, a port that is no Zenoh)."""
@@ -301,11 +307,15 @@ def _watch_for_refusal(config: zenoh.Config, finished: threading.Event) -> None:
     while addresses and not finished.wait(REFUSAL_CHECK_S):
         if not any(_accepts_tcp(address) for address in addresses):
             continue
+        started = time.monotonic()
         try:
             zenoh.open(probe).close()
         except zenoh.ZError:
-            if not finished.is_set():
+            refused_fast = time.monotonic() - started < REFUSAL_FAST_S
+            if refused_fast and not finished.is_set():
                 log.warning("%s", _refusal_warning(config))
+            if not refused_fast:  # no answer in time (a stalled router, a port that is no Zenoh): no verdict
+                continue
         return
 
 

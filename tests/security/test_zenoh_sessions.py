@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 import shutil
+import signal
 import threading
 import time
 
@@ -13,8 +14,8 @@ import pytest
 from rollmap.cli import main
 from rollmap.supervisor import Child, free_tcp_port, rollmap_command
 from services.security import Credential, SecretsLayout, read_users, write_private
-from services.zenoh_config import (CONFIG_LOG_TARGET, REFUSAL_CHECK_S, WAIT_NOTICE_S, OpenInterrupted,
-                                   client_config, open_session, zenoh_log_filter)
+from services.zenoh_config import (CONFIG_LOG_TARGET, REFUSAL_CHECK_S, REFUSAL_FAST_S, WAIT_NOTICE_S,
+                                   OpenInterrupted, client_config, open_session, zenoh_log_filter)
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -57,6 +58,23 @@ def test_refused_session_is_named_and_an_absent_router_is_not(secured_fleet, tmp
     absent = f"tcp/127.0.0.1:{free_tcp_port()}"  # nothing listens: plain waiting, no blame on credentials
     records, _ = waited_log(client_config(absent, credentials_file=str(wrong)), caplog, wait_s)
     assert [r.levelno for r in records] == [logging.INFO] and "waiting for the router" in records[0].getMessage()
+
+
+def test_a_router_that_does_not_answer_is_not_taken_for_a_refusal(tmp_path, caplog):
+    """A router that accepts the TCP connection but stalls (SIGSTOPped here: a loaded or swapping
+    host) fails the probe only after Zenoh's 10 s handshake timeout; that says nothing about
+    credentials, so there is no warning blaming them."""
+    port = free_tcp_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    router = Child("router", rollmap_command("router", "--listen", endpoint), tmp_path / "router.log").start()
+    try:
+        router.wait_tcp(port)
+        router.proc.send_signal(signal.SIGSTOP)
+        records, _ = waited_log(client_config(endpoint), caplog, REFUSAL_FAST_S + 11.0)
+    finally:
+        router.proc.send_signal(signal.SIGCONT)
+        router.stop()
+    assert not [r.getMessage() for r in records if r.levelno == logging.WARNING]
 
 
 def test_refused_mapper_waits_and_joins_the_router_restarted_with_its_new_password(tmp_path):

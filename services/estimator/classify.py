@@ -226,7 +226,8 @@ def observation_log_likelihoods(
 
     A window shorter than the terrain's calibration windows (``duration_s``) gets the covariance
     scaled up by the ratio (means and spectra average over fewer samples). Rows with a non-finite
-    feature carry no terrain evidence: they are ``unknown``.
+    feature (a 3 dB read-off that measured no corner) carry no terrain evidence: on their own they
+    are ``unknown``; `TerrainClassifier` with smoothing gives them no weight at all (`no_evidence`).
     """
     k = classes.dim
     scale = np.ones((len(x), len(classes.names)))
@@ -286,6 +287,14 @@ class Classification:
         }
 
 
+def no_evidence(x: np.ndarray, log_lik: np.ndarray) -> np.ndarray:
+    """The filter's log-likelihoods: a window with a non-finite feature is a missing observation,
+    equally likely under every state, so the filter carries its belief through it (decaying with
+    the distance driven) instead of being reset to a certain ``unknown``. A window of the paper method
+    whose 3 dB read-off found no corner used to wipe out a p(gravel) of 0.99 before it."""
+    return np.where(np.all(np.isfinite(x), axis=1)[:, None], log_lik, 0.0)
+
+
 @dataclass
 class TerrainClassifier:
     """Streaming classifier with explicit filter state (the last posterior and where it ended)."""
@@ -328,7 +337,7 @@ class TerrainClassifier:
         if self.smooth:
             steps = self._step_distances(windows)
             prior = uniform if self.log_state is None else self.log_state
-            log_post = forward_filter(log_lik, switch_probability(steps, self.patch_length_m), prior)
+            log_post = forward_filter(no_evidence(x, log_lik), switch_probability(steps, self.patch_length_m), prior)
             self.log_state = log_post[-1]
         else:
             log_post = log_lik + uniform

@@ -406,6 +406,12 @@ def _grid_start(freq_hz, psd, gain2, n_grid):
     return best
 
 
+MAX_READ_OFF_BAND_MULTIPLE = 2.0
+"""A 3 dB read-off above this multiple of the top fitted bin is null: beyond it the fitted
+Lorentzian falls by less than 1 dB (1 / (1 + (1/2)^2)) inside the band, so the band shows no
+roll-off to measure (`lorentzian_cutoff_hz`)."""
+
+
 def lorentzian_cutoff_hz(freq_hz: np.ndarray, psd: np.ndarray, fit_max_hz: float,
                          gain2: np.ndarray | None = None) -> float:
     """3 dB cutoff (Hz) of ``S0/(1+(f/fc)^2) + floor`` fitted to a PSD seen through ``gain2``
@@ -417,15 +423,16 @@ def lorentzian_cutoff_hz(freq_hz: np.ndarray, psd: np.ndarray, fit_max_hz: float
     e^3 of the band and ``S0``, ``floor`` within the PSD's range widened by its own span.
 
     NaN when the terrain part does not stand above the floor, when the fitted ``fc`` ends at (within
-    ``_FC_BOUND_TOL`` in log of) either end of its search, and when the read-off lies above the
-    highest fitted bin. At a bound the likelihood was still rising towards it: the spectrum is flat
-    over the band (the corner is somewhere above it) or rolls off over all of it (somewhere below),
-    and the number is the search's limit (the top bin times e^3: 241 Hz for a band ending at 12 Hz),
-    not the ground's. Above the band the terrain part falls by less than 3 dB within the bins the fit
-    sees, so the half-power point is an extrapolation of the model, not a measurement (and above
-    ``fit_max_hz`` the encoder noise is no flat floor to check it against). A NaN cutoff is the
-    documented ``null``: the paper classifier calls such a window ``unknown``, calibration leaves
-    it out of the cutoff statistics.
+    ``_FC_BOUND_TOL`` in log of) either end of its search, and when the read-off lies above
+    `MAX_READ_OFF_BAND_MULTIPLE` times the highest fitted bin. At a bound the likelihood was still
+    rising towards it: the spectrum is flat over the band (the corner is somewhere above it) or rolls
+    off over all of it (somewhere below), and the number is the search's limit (the top bin times
+    e^3: 241 Hz for a band ending at 12 Hz), not the ground's. A corner more than twice the band's
+    top lowers the terrain part by less than 1 dB within the bins the fit sees, so no roll-off was
+    measured; one just above the top is: a 2.5 s window of the twin's 6 Hz gravel reads 12.9-23.8 Hz
+    in about one window in five, the scatter of a real estimate, which calling null would turn into
+    a window without evidence. A NaN cutoff is the documented ``null``: calibration leaves it out of
+    the cutoff statistics, the paper classifier takes no evidence from the window.
     """
     if len(freq_hz) < 3:
         return math.nan
@@ -444,7 +451,7 @@ def lorentzian_cutoff_hz(freq_hz: np.ndarray, psd: np.ndarray, fit_max_hz: float
     if s0_fit <= floor_fit or not lower[1] + _FC_BOUND_TOL < fit[1] < upper[1] - _FC_BOUND_TOL:
         return math.nan
     cutoff = fc_fit * math.sqrt((s0_fit + floor_fit) / (s0_fit - floor_fit))
-    return float(cutoff) if cutoff <= f[-1] else math.nan
+    return float(cutoff) if cutoff <= MAX_READ_OFF_BAND_MULTIPLE * f[-1] else math.nan
 
 
 @njit(cache=True)

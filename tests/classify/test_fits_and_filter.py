@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from services.estimator.calibration import fit_friction, fit_line
 from services.estimator.classify import (
+    UNKNOWN,
     GaussianClasses,
+    TerrainClassifier,
     forward_filter,
     observation_log_likelihoods,
     switch_probability,
@@ -21,6 +25,8 @@ from services.estimator.library import (
     load_library,
     save_library,
 )
+
+FLEET_LIBRARY = Path(__file__).resolve().parents[2] / "services/estimator/libraries/twin_fleet.toml"
 
 
 def test_friction_fit_recovers_asymmetric_coulomb_and_viscous():
@@ -183,3 +189,23 @@ def test_a_shorter_window_gets_a_proportionally_wider_gate():
     assert np.argmax(ll[0]) == 2  # a calibration-length window 1.2 gates out: unknown
     assert np.argmax(ll[1]) == 0  # half as long: its spread is twice the variance, inside the gate
     assert d2[1] == pytest.approx(d2[0] / 2)
+
+
+def test_a_window_without_a_cutoff_keeps_the_filters_belief():
+    """The paper method needs the 3 dB cutoff; a window whose read-off measured no corner (null) is
+    `unknown` on its own, but along a path it is a missing observation: the filter keeps calling the
+    surface it was sure of (it used to reset to a certain `unknown`, wiping out p(gravel) = 0.99)."""
+    library = load_library(FLEET_LIBRARY)
+    gravel = library.terrains["gravel"]
+
+    def window(i: int, cutoff_hz: float) -> SimpleNamespace:
+        x0 = 0.75 * i  # 2.5 s windows at 0.3 m/s, back to back
+        return SimpleNamespace(cr=gravel.cr_mean, cutoff_hz=cutoff_hz, distance_m=0.75, t_start_s=2.5 * i,
+                               t_end_s=2.5 * (i + 1), start_pose=(x0, 0.0, 0.0), end_pose=(x0 + 0.75, 0.0, 0.0))
+
+    windows = [window(i, math.nan if i == 3 else gravel.cutoff_hz_mean) for i in range(6)]
+    smoothed = TerrainClassifier(library, method="paper").classify(windows)
+    alone = TerrainClassifier(library, method="paper", smooth=False).classify(windows)
+    assert [c.label for c in smoothed] == ["gravel"] * 6
+    assert smoothed[3].probabilities["gravel"] > 0.8
+    assert alone[3].label == UNKNOWN and alone[3].probabilities[UNKNOWN] == pytest.approx(1.0)

@@ -10,7 +10,7 @@ from scipy import optimize, signal
 
 from services.estimator.features import (
     SpectrumConfig, _grid_start, _mean_std, _order_statistics, _whittle_fit, _whittle_terms, box_plot, harmonic_fit,
-    lorentzian_cutoff_hz, observer_gain2, welch_psd, window_features,
+    MAX_READ_OFF_BAND_MULTIPLE, lorentzian_cutoff_hz, observer_gain2, welch_psd, window_features,
 )
 
 TS = 0.0005
@@ -131,15 +131,15 @@ BINS_HZ = np.arange(0.0, 12.5, 0.125)  # an 8 s Welch segment's bins up to the 1
 
 @pytest.mark.parametrize("terrain_psd", [
     pytest.param(lambda f: np.full(f.size, 1e-4), id="flat"),
-    pytest.param(lambda f: 1e-4 / (1 + (f / 30.0) ** 2) + 1e-8, id="corner-30-hz"),
+    pytest.param(lambda f: 1e-4 / (1 + (f / 60.0) ** 2) + 1e-8, id="corner-60-hz"),
     pytest.param(lambda f: 1e-10 / np.maximum(f, 0.125) ** 2, id="roll-off"),
     pytest.param(lambda f: 1e-8 / np.maximum(f, 0.125) ** 2 + 1e-12, id="roll-off-over-floor"),
 ])
 def test_a_corner_the_band_does_not_see_is_not_read_off(terrain_psd):
     """Noiseless spectra through the observer whose corner lies outside the 0.25-12 Hz band: flat
     over it (the fit's corner runs to its upper bound, 12 e^3 = 241 Hz, which was reported as the
-    ground's cutoff), a corner at 30 Hz (the terrain part falls 0.6 dB by 12 Hz: its half-power
-    point is not in the data), and a roll-off over the whole band (the corner runs to, or stalls
+    ground's cutoff), a corner at 60 Hz (the terrain part falls 0.17 dB by 12 Hz: no roll-off in
+    the data), and a roll-off over the whole band (the corner runs to, or stalls
     0.085 in log short of, the lower bound 0.25 / e^3 Hz): no cutoff, the documented null."""
     gain2 = observer_gain2(BINS_HZ, (300.0, 30.0))
     assert math.isnan(lorentzian_cutoff_hz(BINS_HZ, terrain_psd(BINS_HZ) * gain2, 12.0, gain2))
@@ -148,16 +148,26 @@ def test_a_corner_the_band_does_not_see_is_not_read_off(terrain_psd):
 @pytest.mark.parametrize("seed", range(8))
 def test_no_cutoff_above_the_fitted_band(seed):
     """Periodograms averaged over 16 segments (a long straight) of a texture whose corner is
-    100 Hz: every read-off is null or inside the band, never the search's 241 Hz limit; and a
-    corner inside the band (6 Hz, the twin's gravel) is still read within 10 %."""
+    100 Hz: every read-off is null or within twice the band's top (where the band shows a roll-off),
+    never the search's 241 Hz limit; and a corner inside the band (6 Hz, the twin's gravel) is
+    still read within 10 %."""
     rng = np.random.default_rng(seed)
     gain2 = observer_gain2(BINS_HZ, (300.0, 30.0))
     scatter = rng.gamma(16, 1 / 16, size=(2, BINS_HZ.size))
     high = (1e-4 / (1 + (BINS_HZ / 100.0) ** 2) + 2e-8) * gain2 * scatter[0]
     cutoff = lorentzian_cutoff_hz(BINS_HZ, high, 12.0, gain2)
-    assert math.isnan(cutoff) or cutoff <= 12.0
+    assert math.isnan(cutoff) or cutoff <= MAX_READ_OFF_BAND_MULTIPLE * 12.0
     gravel = (1e-4 / (1 + (BINS_HZ / 6.0) ** 2) + 2e-8) * gain2 * scatter[1]
     assert lorentzian_cutoff_hz(BINS_HZ, gravel, 12.0, gain2) == pytest.approx(6.0, rel=0.1)
+
+
+def test_a_corner_just_above_the_band_is_still_read_off():
+    """A 16 Hz corner rolls the terrain part off by 1.9 dB at the band's 12 Hz top: a measured
+    corner, read off near 16 Hz, not null (a null cost the paper classifier a fifth of the twin's
+    2.5 s gravel windows when every read-off above 12 Hz was dropped)."""
+    gain2 = observer_gain2(BINS_HZ, (300.0, 30.0))
+    psd = (1e-4 / (1 + (BINS_HZ / 16.0) ** 2) + 2e-8) * gain2
+    assert lorentzian_cutoff_hz(BINS_HZ, psd, 12.0, gain2) == pytest.approx(16.0, rel=0.1)
 
 
 @pytest.mark.parametrize("seed", range(5))

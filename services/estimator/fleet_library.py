@@ -24,7 +24,9 @@ from services.estimator.library import LIBRARY_DIR
 FLEET_LIBRARY = LIBRARY_DIR / "twin_fleet.toml"
 TERRAINS = ("polished_cement", "tar_road", "rubber_carpet", "gravel", "grass", "sand")
 SPEEDS_MPS = (0.3, 0.4, 0.5, 0.6)
-SEEDS = (201, 202)
+PLAN_SEED = 201
+REPEATS = 2
+"""Runs per terrain and speed, each with its own seed spawned from `PLAN_SEED` (`twin.seeds`)."""
 STRAIGHT_M = 12.0
 
 
@@ -36,6 +38,7 @@ def build_fleet_library(window_s: float, *, profile_path: str | None = None):
     from services.estimator.pipeline import estimate_log
     from services.estimator.profile import load_profile
     from services.estimator.twin import simulate, straight_mission
+    from services.estimator.twin.seeds import run_seed
 
     profile = load_profile(profile_path)
     config = classifier_window_config(window_s)
@@ -47,8 +50,9 @@ def build_fleet_library(window_s: float, *, profile_path: str | None = None):
     for terrain in TERRAINS:
         windows = []
         for speed in SPEEDS_MPS:
-            for seed in SEEDS:
-                log, _ = simulate(profile, straight_mission(speed, distance_m=STRAIGHT_M), world=terrain, seed=seed)
+            for repeat in range(REPEATS):
+                log, _ = simulate(profile, straight_mission(speed, distance_m=STRAIGHT_M), world=terrain,
+                                  seed=run_seed(PLAN_SEED, terrain, speed, repeat))
                 windows += estimate_log(profile, log, window_config=config).windows
         signature = terrain_signature(windows, profile_name=profile.name,
                                       rtob_bandwidth_radps=profile.observer.rtob_bandwidth_radps)

@@ -23,7 +23,6 @@ error per term, which is defined for every truth.
 from __future__ import annotations
 
 import math
-import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -38,6 +37,7 @@ from services.estimator.pipeline import estimate_log
 from services.estimator.profile import WHEELS, Friction, RobotProfile
 from services.estimator.twin import Mission, Segment, TerrainCatalogue, load_terrains, load_world, simulate
 from services.estimator.twin import straight_mission
+from services.estimator.twin.seeds import run_seed
 from services.estimator.twin.world import WORLD_DIR
 
 PAPER_SPEEDS_MPS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
@@ -80,8 +80,7 @@ class PaperPlan:
         speed), not on ``--jobs``, the order the runs finish in, or which other runs the plan holds.
         """
         base = self.calibration_seed if role in ("freewheel", "calibration") else self.evaluation_seed
-        key = (RUN_ROLES.index(role), zlib.crc32(terrain.encode()), int(round(abs(speed_mps) * 1000.0)))
-        return int(np.random.SeedSequence(base, spawn_key=key).generate_state(1, np.uint64)[0])
+        return run_seed(base, terrain, speed_mps, RUN_ROLES.index(role))
 
 
 def freewheel_calibration_mission(speeds_mps, wheel_radius_m: float, *, revolutions: float = 2.0,

@@ -16,11 +16,14 @@ import math
 import numpy as np
 import pytest
 import tomli_w
+from scipy.stats import chi2
 
 from rollmap.cli import main
 from services.estimator.calibration import classifier_window_config, terrain_signature
 from services.estimator.classify import (
+    DEFAULT_GATE_QUANTILE,
     RICH_FEATURES,
+    GaussianClasses,
     TerrainClassifier,
     classify_windows,
     gaussian_classes,
@@ -158,7 +161,7 @@ def test_a_terrain_calibrated_from_fewer_windows_than_features_recognises_its_su
 def test_unknown_is_most_likely_exactly_outside_every_gate(method):
     """Random windows around every terrain of the fleet library, from well inside to well outside
     its gate (and at half the calibration length): ``unknown`` has the highest likelihood iff every
-    d^2/gate > 1. Includes the reviewer's window between grass and sand (d^2/gate 1.10 and 1.09)."""
+    d^2/gate > 1."""
     classes = gaussian_classes(load_library(FLEET_LIBRARY), method)
     rng = np.random.default_rng(7)
     rows = []
@@ -168,10 +171,7 @@ def test_unknown_is_most_likely_exactly_outside_every_gate(method):
         radius = rng.uniform(0.3, 2.0, size=(400, 1)) * math.sqrt(gate)
         rows.append(mean + (z / np.linalg.norm(z, axis=1, keepdims=True) * radius) @ chol.T)
     x = np.vstack(rows)
-    if method == "paper":
-        x = np.vstack([x, [[0.0814, 4.12]]])
     duration = rng.choice(classes.window_s[:1] * np.array([1.0, 0.5]), size=len(x))
-    duration[-1] = classes.window_s[0]  # the reviewer's window was of the calibration length
     ll, _ = observation_log_likelihoods(x, classes, duration)
     ratio = classes.window_s[None, :] / duration[:, None]
     relative = mahalanobis_sq(x, classes) / np.maximum(ratio, 1.0) / classes.gate_d2[None, :]
@@ -180,8 +180,22 @@ def test_unknown_is_most_likely_exactly_outside_every_gate(method):
     unknown_wins = ll[:, -1] > ll[:, :-1].max(axis=1)
     assert 0.2 < outside.mean() < 0.8  # both cases are well represented
     np.testing.assert_array_equal(unknown_wins[clear], outside[clear])
-    if method == "paper":
-        assert outside[-1] and unknown_wins[-1]
+
+
+def test_a_tight_terrain_outside_its_gate_does_not_beat_unknown():
+    """The reviewer's case: a window just outside a wide terrain's gate (d^2/gate 1.10) and outside a
+    tight one's (1.36). The tight terrain's density there was above the wide one's gate density,
+    which was unknown's likelihood, so the window was called the tight terrain."""
+    gate = float(chi2.ppf(DEFAULT_GATE_QUANTILE, 2))
+    covs = np.array([np.eye(2), 0.01 * np.eye(2)])
+    classes = GaussianClasses(("wide", "tight"), np.array([[0.0, 0.0], [5.0, 0.0]]), np.linalg.inv(covs),
+                              np.linalg.slogdet(covs)[1], np.full(2, gate), None)
+    x = np.array([[1.05 * math.sqrt(gate), 0.0]])
+    relative = mahalanobis_sq(x, classes)[0] / gate
+    assert np.all(relative > 1.0) and relative[0] < 1.2
+    ll, _ = observation_log_likelihoods(x, classes)
+    assert ll[0, 1] > ll[0, 0]  # the tight terrain is the likelier of the two
+    assert ll[0, -1] > ll[0, :-1].max()
 
 
 # --- 4. finite but absurd numbers ---

@@ -193,12 +193,17 @@ def prepare(args: argparse.Namespace, stop):
 def _reused_run(outbox, run_id: str) -> str | None:
     """Why a new sim or live run cannot take ``run_id``, or None. Its seqs start at 0 again, so with a
     run id the outbox already holds every observation up to the acknowledged seq would be dropped as
-    a duplicate (by the outbox, then by the mapper) without an error. A replay may repeat its run id:
-    the same log gives the same observations, and that is what makes a replay idempotent."""
+    a duplicate (by the outbox, then by the mapper) without an error. Any acknowledgement counts, also
+    one of intervals only (acknowledged up to seq -1: its seq 0 given up by a full outbox), whose seqs
+    the mapper drops as well. A replay may repeat its run id: the same log gives the same
+    observations, and that is what makes a replay idempotent."""
     acked, pending = outbox.acked_seq(run_id), outbox.pending_runs().get(run_id)
-    if acked < 0 and pending is None:
+    if not outbox.acknowledged(run_id) and pending is None:
         return None
-    held = f"acknowledged up to seq {acked}" if acked >= 0 else f"{pending[0]} unacknowledged"
+    if acked >= 0:
+        held = f"acknowledged up to seq {acked}"
+    else:
+        held = "acknowledged above a gap" if pending is None else f"{pending[0]} unacknowledged"
     return (f"run id {run_id!r} already has observations in outbox {outbox.path} ({held}): a new run would "
             "start again at seq 0 and be dropped as duplicates; give it a new --run-id")
 

@@ -14,10 +14,12 @@ restart; the mapper applies each ``(robot, run, seq)`` once, so re-sending is al
   robot's control loop never waits on the network), listens to ``rollmap/map/ack/{robot_id}``
   (`ObservationAck`: the seq up to which everything is stored and the stored intervals above it)
   and prunes, and re-sends pending observations when the acknowledgement has not advanced for
-  ``resend_after_s`` (a lost observation, a partition, a mapper that was away): at most
-  `RESEND_BATCH` per tick, those least recently sent first (each entry's ``last_sent``), so every
-  pending observation gets its turn however many others wait. ``drain(timeout_s)`` waits (bounded)
-  until everything is acknowledged, at the end of a mission.
+  ``resend_after_s`` (a lost observation, a partition, a mapper that was away). Re-sends rotate
+  over the whole outbox (a cursor on the row id), so every pending observation gets its turn however
+  many others wait, and they are paced (at most `RESEND_BATCH` per ``resend_after_s``). When each
+  entry was sent is kept in memory only: re-sending writes nothing to the outbox's disk, and a robot
+  with a backlog on a nearly full disk still starts. ``drain(timeout_s)`` waits (bounded) until
+  everything is acknowledged, at the end of a mission.
 
 A full outbox drops its oldest entries. The robot gives those up: the mapper acknowledges the
 intervals stored above the gap they leave, so the observations after it are still forgotten once
@@ -35,6 +37,7 @@ import queue
 import sqlite3
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -54,7 +57,7 @@ log = logging.getLogger("rollmap.outbox")
 RESEND_AFTER_S = 2.0
 """Pending observations are re-sent when no acknowledgement advanced for this long."""
 RESEND_BATCH = 500
-"""At most this many observations are re-sent per tick, those least recently sent first."""
+"""Re-sends read at most this many entries per tick, and send at most this many per ``resend_after_s``."""
 MAX_ENTRIES = 500_000
 """Outbox bound (about 1 KB each); beyond it the oldest are dropped, loudly and counted."""
 
@@ -75,20 +78,15 @@ class OutboxEntry:
     run_id: str
     seq: int
     payload: bytes
+    row_id: int = 0
+    """Its place in the outbox (increasing as entries are stored): what the re-sends' cursor follows."""
 
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS outbox (id INTEGER PRIMARY KEY AUTOINCREMENT, run_id TEXT NOT NULL, seq INTEGER NOT NULL,
-                                   payload BLOB NOT NULL, last_sent REAL NOT NULL DEFAULT 0, UNIQUE (run_id, seq));
+                                   payload BLOB NOT NULL, UNIQUE (run_id, seq));
 CREATE TABLE IF NOT EXISTS acked (run_id TEXT PRIMARY KEY, seq INTEGER NOT NULL);
 """
-LAST_SENT_INDEX = "CREATE INDEX IF NOT EXISTS outbox_last_sent ON outbox (last_sent, id)"
-"""Re-sends pick the least recently sent entries of an outbox of up to `MAX_ENTRIES` (created after
-the column is added to an outbox written before ``last_sent`` existed)."""
-
-
-NEVER_SENT = float("-inf")
-"""``last_sent`` of an entry due at once, whatever the monotonic clock reads (it starts near 0 at boot)."""
 
 
 class OutboxError(OSError):
@@ -99,10 +97,9 @@ class Outbox:
     """Observations not yet acknowledged, in one SQLite file (synchronous=FULL: a power cut keeps them).
     A file that is not an outbox (another program's database, a map) raises ``ForeignDatabaseError``
     and is left unchanged, and one another robot process holds raises ``DatabaseInUseError``
-    (`services.sqlite_file`). ``last_sent`` is when each entry was last published, in monotonic
-    seconds of the robot process (`OutboxPublisher` makes all of them due when it starts: another
-    process's clock, perhaps another boot's); an outbox written before the column existed gets it,
-    0, so its entries are due at once."""
+    (`services.sqlite_file`). Opening one writes nothing to it (but the mark on a file written before
+    the mark existed). An outbox written by a rollmap that stored each entry's send time has a
+    ``last_sent`` column and its index: they stay there unused (its default fills the column)."""
 
     def __init__(self, path: str | Path, max_entries: int = MAX_ENTRIES) -> None:
         self.path = Path(path)
@@ -112,17 +109,13 @@ class Outbox:
         self._lock = threading.Lock()
         self._owner = lock_exclusive(self.path)  # one robot process per outbox
         try:
-            self._db = open_owned(self.path, OUTBOX_APPLICATION_ID, schema_layout(SCHEMA),
-                                  added_columns={"outbox": frozenset({"last_sent"})})
+            self._db = open_owned(self.path, OUTBOX_APPLICATION_ID, schema_layout(SCHEMA))
         except BaseException:
             os.close(self._owner)
             raise
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.executescript(SCHEMA)
-        if "last_sent" not in {row[1] for row in self._db.execute("PRAGMA table_info(outbox)")}:
-            self._db.execute("ALTER TABLE outbox ADD COLUMN last_sent REAL NOT NULL DEFAULT 0")
-        self._db.execute(LAST_SENT_INDEX)
 
     def close(self) -> None:
         with self._lock:
@@ -144,15 +137,16 @@ class Outbox:
                     self._db.rollback()
                 raise OutboxError(f"outbox {self.path}: {exc}") from exc
 
-    def add(self, run_id: str, seq: int, payload: bytes) -> bool:
-        """Store one observation (durably, before it is published, sent now as far as re-sends are
-        concerned); False if already acknowledged or stored."""
+    def add(self, run_id: str, seq: int, payload: bytes) -> int | None:
+        """Store one observation (durably, before it is published); its row id, None if already
+        acknowledged or stored."""
         with self._writing():
             row = self._db.execute("SELECT seq FROM acked WHERE run_id = ?", (run_id,)).fetchone()
             if row is not None and seq <= row[0]:
-                return False
-            added = self._db.execute("INSERT OR IGNORE INTO outbox (run_id, seq, payload, last_sent) VALUES "
-                                     "(?, ?, ?, ?)", (run_id, seq, bytes(payload), time.monotonic())).rowcount == 1
+                return None
+            cursor = self._db.execute("INSERT OR IGNORE INTO outbox (run_id, seq, payload) VALUES (?, ?, ?)",
+                                      (run_id, seq, bytes(payload)))
+            added = cursor.lastrowid if cursor.rowcount == 1 else None
             excess = self._db.execute("SELECT COUNT(*) FROM outbox").fetchone()[0] - self.max_entries
             if excess > 0:
                 self._db.execute("DELETE FROM outbox WHERE id IN (SELECT id FROM outbox ORDER BY id LIMIT ?)",
@@ -166,12 +160,12 @@ class Outbox:
         """The mapper stored every seq <= ``acked_seq`` of ``run_id`` (-1: none) and every one in the
         ``above`` intervals ``[lo, hi]``: forget them; returns how many. Only ``acked_seq`` is kept
         (`add` refuses what it covers): a seq in an interval that is stored again is acknowledged
-        again as a duplicate."""
+        again as a duplicate. The run is recorded even when ``acked_seq`` is -1 (its seq 0 given up
+        by a full outbox): the mapper knows it, so a new run must not take its id (`acknowledged`)."""
         with self._writing(), self._db:
             self._db.execute("BEGIN IMMEDIATE")
-            if acked_seq >= 0:
-                self._db.execute("INSERT INTO acked VALUES (?, ?) ON CONFLICT (run_id) DO UPDATE SET seq = "
-                                 "MAX(seq, excluded.seq)", (run_id, acked_seq))
+            self._db.execute("INSERT INTO acked VALUES (?, ?) ON CONFLICT (run_id) DO UPDATE SET seq = "
+                             "MAX(seq, excluded.seq)", (run_id, acked_seq))
             removed = self._db.execute("DELETE FROM outbox WHERE run_id = ? AND seq <= ?", (run_id, acked_seq)).rowcount
             for lo, hi in above:
                 removed += self._db.execute("DELETE FROM outbox WHERE run_id = ? AND seq BETWEEN ? AND ?",
@@ -184,6 +178,16 @@ class Outbox:
             row = self._db.execute("SELECT seq FROM acked WHERE run_id = ?", (run_id,)).fetchone()
             return -1 if row is None else row[0]
 
+    def acknowledged(self, run_id: str) -> bool:
+        """Whether any acknowledgement of ``run_id`` arrived (perhaps only of intervals above a gap)."""
+        with self._lock:
+            return self._db.execute("SELECT 1 FROM acked WHERE run_id = ?", (run_id,)).fetchone() is not None
+
+    def last_row_id(self) -> int:
+        """The row id of the newest pending entry (0: none)."""
+        with self._lock:
+            return self._db.execute("SELECT COALESCE(MAX(id), 0) FROM outbox").fetchone()[0]
+
     def pending_runs(self) -> dict[str, tuple[int, int, int]]:
         """Per run with unacknowledged observations: (how many, first seq, last seq)."""
         with self._lock:
@@ -193,34 +197,31 @@ class Outbox:
 
     def pending(self, limit: int | None = None) -> list[OutboxEntry]:
         """Unacknowledged observations, oldest first."""
+        return self.after(0, -1 if limit is None else limit)
+
+    def after(self, row_id: int, limit: int) -> list[OutboxEntry]:
+        """At most ``limit`` (-1: all) unacknowledged observations stored after row ``row_id``, oldest
+        first: one read of the primary key's order, however large the outbox."""
         with self._lock:
-            rows = self._db.execute("SELECT run_id, seq, payload FROM outbox ORDER BY id LIMIT ?",
-                                    (-1 if limit is None else limit,)).fetchall()
-        return [OutboxEntry(run, seq, payload) for run, seq, payload in rows]
-
-    def due(self, sent_before_s: float, limit: int) -> list[OutboxEntry]:
-        """At most ``limit`` unacknowledged observations last sent at or before ``sent_before_s``
-        (monotonic s), least recently sent first: no fixed set of entries takes every re-send."""
-        with self._lock:
-            rows = self._db.execute("SELECT run_id, seq, payload FROM outbox WHERE last_sent <= ? "
-                                    "ORDER BY last_sent, id LIMIT ?", (sent_before_s, limit)).fetchall()
-        return [OutboxEntry(run, seq, payload) for run, seq, payload in rows]
-
-    def mark_sent(self, entries: Sequence[OutboxEntry], at_s: float) -> None:
-        """``entries`` were published at ``at_s`` (monotonic s); one transaction."""
-        with self._writing(), self._db:
-            self._db.execute("BEGIN IMMEDIATE")
-            self._db.executemany("UPDATE outbox SET last_sent = ? WHERE run_id = ? AND seq = ?",
-                                 [(at_s, e.run_id, e.seq) for e in entries])
-
-    def mark_all_due(self) -> None:
-        """Every entry due for a re-send now (what a previous process left: its clock is not ours)."""
-        with self._writing():
-            self._db.execute("UPDATE outbox SET last_sent = ? WHERE last_sent > ?", (NEVER_SENT, NEVER_SENT))
+            rows = self._db.execute("SELECT id, run_id, seq, payload FROM outbox WHERE id > ? ORDER BY id LIMIT ?",
+                                    (row_id, limit)).fetchall()
+        return [OutboxEntry(run, seq, payload, row) for row, run, seq, payload in rows]
 
 
 class OutboxPublisher:
-    """Publishes a robot's observations from its `Outbox` until the mapper acknowledges them."""
+    """Publishes a robot's observations from its `Outbox` until the mapper acknowledges them.
+
+    Re-sends (only while no acknowledgement advanced for ``resend_after_s``) walk the outbox in row
+    id order from a cursor, up to `RESEND_BATCH` entries a tick, wrapping to the start at its end,
+    and send again those this process sent ``resend_after_s`` ago or longer. They are paced by a
+    budget that starts at `RESEND_BATCH` and refills at `RESEND_BATCH` per ``resend_after_s``: in
+    any t seconds at most RESEND_BATCH * (1 + t / resend_after_s) re-sends (250/s with the
+    defaults, as when every tick took the oldest 500), and with P entries pending each is re-sent
+    within about (1 + P / RESEND_BATCH) * resend_after_s of its last send (the rotation's length).
+    Before, each tick took the 500 oldest, and newer lost ones behind 500 stuck entries never went
+    out again; then the send times were stored, and a partition rewrote 500 rows a tick (88 MB in
+    12 s with 20,000 pending) and the start an UPDATE of every row (a robot with a backlog on a
+    nearly full disk could not start)."""
 
     def __init__(self, session: zenoh.Session, robot_id: str, outbox: Outbox, *,
                  resend_after_s: float = RESEND_AFTER_S, tick_s: float = 0.25) -> None:
@@ -233,12 +234,17 @@ class OutboxPublisher:
         self.acks = 0
         self.rejected_acks = 0
         self._fresh: queue.SimpleQueue[OutboxEntry | None] = queue.SimpleQueue()
-        # What a previous process left is due at once; any other entry counts from when `Outbox.add`
-        # stored it: `send` stores an observation a moment before it hands it to the sender thread,
-        # and in between it is fresh, not stale (counted as stale, it went out twice).
-        outbox.mark_all_due()
-        self._store_failing = False
-        """The last `Outbox.mark_sent` failed (disk full): logged once, until one succeeds again."""
+        self._sent_at: OrderedDict[int, float] = OrderedDict()
+        """Row id -> when this process last published it (monotonic s), oldest first. Only the last
+        ``resend_after_s`` of sends: an older one is stale anyway, so it is forgotten."""
+        self._seen_id = outbox.last_row_id()
+        """Every entry up to this row id was left by a previous process (due at once: its clock is
+        not ours), sent by this one or seen pending by the re-sends, so one of them missing from
+        ``_sent_at`` is stale. An entry above it is stored by `send` but not yet handed to the sender
+        thread: it counts from when the re-sends first see it (counted as stale, it went out twice)."""
+        self._cursor = 0  # the row id the next re-sends continue after
+        self._budget = float(RESEND_BATCH)
+        self._budget_at_s = time.monotonic()
         self._ack_advanced_s = float("-inf")  # what a previous process left pending goes out at the first tick
         self._publisher = observation_publisher(session, robot_id)
         self._ack_sub = session.declare_subscriber(keys.ack_key(robot_id), self._on_ack)
@@ -249,11 +255,11 @@ class OutboxPublisher:
         """Store ``payload`` (a `TerrainObservation` JSON) durably, then publish it from the sender thread.
         Raises `OutboxError` when it cannot be stored."""
         dropped = self.outbox.dropped
-        added = self.outbox.add(run_id, seq, payload)
+        row_id = self.outbox.add(run_id, seq, payload)
         if self.outbox.dropped > dropped:
             DROPPED.inc(self.outbox.dropped - dropped, robot_id=self.robot_id)
-        if added:
-            self._fresh.put(OutboxEntry(run_id, seq, bytes(payload)))
+        if row_id is not None:
+            self._fresh.put(OutboxEntry(run_id, seq, bytes(payload), row_id))
 
     def drain(self, timeout_s: float, abort: threading.Event | None = None) -> int:
         """Wait until the outbox is empty (everything acknowledged), ``timeout_s`` passes or ``abort``
@@ -293,6 +299,11 @@ class OutboxPublisher:
             ACKED.inc(removed, robot_id=self.robot_id)
             PENDING.set(len(self.outbox), robot_id=self.robot_id)
 
+    def _mark_sent(self, row_id: int, at_s: float) -> None:
+        self._sent_at[row_id] = at_s
+        self._sent_at.move_to_end(row_id)
+        self._seen_id = max(self._seen_id, row_id)
+
     def _run(self) -> None:
         stopping = False
         while not stopping:
@@ -300,6 +311,7 @@ class OutboxPublisher:
                 entry = self._fresh.get(timeout=self.tick_s)
                 while entry is not None:
                     self._publisher.put(entry.payload)
+                    self._mark_sent(entry.row_id, time.monotonic())
                     self.sent += 1
                     PUBLISHED.inc(robot_id=self.robot_id)
                     entry = self._fresh.get_nowait()
@@ -310,22 +322,33 @@ class OutboxPublisher:
             PENDING.set(len(self.outbox), robot_id=self.robot_id)
 
     def _resend_stale(self) -> None:
-        """Re-send the entries sent ``resend_after_s`` ago or longer, least recently sent first."""
+        """Re-send, within the budget, the stale entries of the next `RESEND_BATCH` after the cursor."""
         now = time.monotonic()
-        if now - self._ack_advanced_s < self.resend_after_s:
+        self._budget = min(float(RESEND_BATCH),
+                           self._budget + (now - self._budget_at_s) * RESEND_BATCH / self.resend_after_s)
+        self._budget_at_s = now
+        while self._sent_at and next(iter(self._sent_at.values())) <= now - self.resend_after_s:
+            self._sent_at.popitem(last=False)
+        if now - self._ack_advanced_s < self.resend_after_s or self._budget < 1:
             return
-        stale = self.outbox.due(now - self.resend_after_s, RESEND_BATCH)
-        if not stale:
-            return
-        for entry in stale:
+        batch = self.outbox.after(self._cursor, RESEND_BATCH)
+        resent = 0
+        for entry in batch:
+            if resent >= int(self._budget):
+                break
+            self._cursor = entry.row_id
+            if entry.row_id in self._sent_at:
+                continue  # sent within resend_after_s
+            if entry.row_id > self._seen_id:
+                self._mark_sent(entry.row_id, now)  # not handed to the sender thread yet: fresh
+                continue
             self._publisher.put(entry.payload)
-        self.resent += len(stale)
-        RESENT.inc(len(stale), robot_id=self.robot_id)
-        try:
-            self.outbox.mark_sent(stale, now)
-        except OutboxError as exc:  # they go out again next tick; the robot's own send reports the disk
-            if not self._store_failing:
-                log.error("re-sent observations not marked as sent: %s", exc)
-            self._store_failing = True
+            self._mark_sent(entry.row_id, now)
+            resent += 1
         else:
-            self._store_failing = False
+            if len(batch) < RESEND_BATCH:
+                self._cursor = 0  # the end of the outbox: the next ones start again at its oldest
+        self._budget -= resent
+        if resent:
+            self.resent += resent
+            RESENT.inc(resent, robot_id=self.robot_id)

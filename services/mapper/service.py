@@ -399,17 +399,20 @@ class MapperService:
 
     def _ack_messages(self, progress_keys) -> list[tuple[str, bytes]]:
         """Per run: ``last_seq`` and the intervals above it, `MAX_ACK_INTERVALS` per message (none
-        for a run of which nothing is stored)."""
+        for a run of which nothing is stored). ``missing`` is counted once per run, not per message:
+        it walks every interval, and a run with 20,000 gaps took 458 ms of the worker thread."""
         now = time.time()
         out = []
         for robot, run in sorted(progress_keys):
             prog = self.state.progress[(robot, run)]
             above = [tuple(interval) for interval in prog.above]
+            if prog.last_seq < 0 and not above:
+                continue
+            missing = prog.missing
             for start in range(0, max(1, len(above)), MAX_ACK_INTERVALS):
-                if prog.last_seq >= 0 or above:
-                    out.append((keys.ack_key(robot), ObservationAck(
-                        robot_id=robot, run_id=run, acked_seq=prog.last_seq, missing=prog.missing,
-                        time_unix_s=now, above=tuple(above[start : start + MAX_ACK_INTERVALS])).to_json_bytes()))
+                out.append((keys.ack_key(robot), ObservationAck(
+                    robot_id=robot, run_id=run, acked_seq=prog.last_seq, missing=missing,
+                    time_unix_s=now, above=tuple(above[start : start + MAX_ACK_INTERVALS])).to_json_bytes()))
         return out
 
     def _publish_acks(self, acks: list[tuple[str, bytes]]) -> None:

@@ -124,3 +124,26 @@ def test_a_robot_back_long_after_with_what_the_mapper_holds_is_acknowledged(serv
     assert stats["observations_applied"] == 10 and stats["rejected"] == {"duplicate": 10}
     mapper.stop()
     assert stored_progress(db)[("r1", "run-a")][:2] == (9, 10)
+
+
+def test_a_run_acknowledged_only_above_a_gap_keeps_its_run_id_taken(tmp_path):
+    """A full outbox of 10 gave up seqs 0-4 of run-a and the mapper acknowledged [5, 14] above
+    acked_seq -1. The outbox still records run-a (acked_seq stays -1: nothing contiguous), across a
+    reopen, so a new sim or live run refuses its id. Before, nothing was recorded and a new run-a's
+    seqs 5-14 were dropped by the mapper as duplicates without an error."""
+    from rollmap.commands.robot import _reused_run
+
+    path = tmp_path / "r1.outbox"
+    box = Outbox(path, max_entries=10)
+    for seq in range(15):
+        box.add("run-a", seq, b"obs %d" % seq)
+    assert box.dropped == 5 and box.ack("run-a", -1, [(5, 14)]) == 10 and len(box) == 0
+    box.close()
+    box = Outbox(path)
+    assert box.acked_seq("run-a") == -1 and box.acknowledged("run-a") and not box.acknowledged("run-b")
+    assert _reused_run(box, "run-b") is None
+    reason = _reused_run(box, "run-a")
+    assert reason is not None and "run id 'run-a' already has observations" in reason
+    assert "acknowledged above a gap" in reason
+    assert box.add("run-a", 0, b"seq 0 again")  # nothing contiguous was acknowledged: add refuses nothing
+    box.close()

@@ -6,6 +6,7 @@ from __future__ import annotations
 import sqlite3
 import time
 
+import pytest
 import zenoh
 
 from schemas import keys
@@ -75,53 +76,132 @@ def test_publisher_resends_only_stale_observations(service_children, tmp_path, f
 
 
 def test_resends_reach_every_pending_entry_however_many_wait(service_children, tmp_path, free_port):
-    """1200 entries wait, 2.4 times RESEND_BATCH, and no acknowledgement comes: re-sends go least
-    recently sent first, so each of them goes out within the first ticks and again after
-    ``resend_after_s``. Before, every tick took the 500 lowest ids, and the 700 others (newer runs'
-    lost observations) were never re-sent."""
+    """1200 entries wait, 2.4 times RESEND_BATCH, and no acknowledgement comes. Re-sends rotate over
+    the whole outbox, paced by a budget of RESEND_BATCH per ``resend_after_s``: each entry goes out
+    within (1 + 1200 / RESEND_BATCH) * resend_after_s = 1.7 s, and again within as long after, never
+    sooner than ``resend_after_s`` after its last send, and in t seconds at most RESEND_BATCH *
+    (1 + t / resend_after_s) re-sends. Before, every tick took the 500 lowest ids, and the 700 others
+    (newer runs' lost observations) were never re-sent."""
     _, endpoint = start_router(service_children, tmp_path, free_port)
-    count = 1200
+    count, resend_after_s = 1200, 0.5
     assert count > 2 * RESEND_BATCH
     box = Outbox(tmp_path / "r1.outbox")
     for seq in range(count):
         box.add("run-a" if seq < 600 else "run-b", seq, b"%d" % seq)
-    received: list[tuple[float, int]] = []
+    received: dict[int, list[float]] = {}
     with zenoh.open(client_config(endpoint)) as session:
-        sub = session.declare_subscriber(keys.robot_key("r1", "observation"),
-                                         lambda s: received.append((time.monotonic(), int(s.payload.to_bytes()))))
+        sub = session.declare_subscriber(keys.robot_key("r1", "observation"), lambda s: received.setdefault(
+            int(s.payload.to_bytes()), []).append(time.monotonic()))
         time.sleep(0.5)
         t0 = time.monotonic()
-        sender = OutboxPublisher(session, "r1", box, resend_after_s=1.0, tick_s=0.05)
-        time.sleep(1.6)
+        sender = OutboxPublisher(session, "r1", box, resend_after_s=resend_after_s, tick_s=0.02)
+        time.sleep(3.6)
         sender.close()
+        elapsed_s = time.monotonic() - t0
         sub.undeclare()
     box.close()
-    first = {seq for t, seq in received if t - t0 < 0.8}  # what a previous process left: all due at once
-    assert first == set(range(count))
-    again = [seq for t, seq in received if t - t0 >= 0.8]
-    assert sorted(again) == list(range(count))  # once more each, 1 s after its first re-send
+    rotation_s = (1 + count / RESEND_BATCH) * resend_after_s
+    assert sorted(received) == list(range(count))
+    assert max(times[0] - t0 for times in received.values()) < rotation_s  # what a previous process left
+    assert all(len(times) >= 2 and times[1] - times[0] < rotation_s for times in received.values())
+    assert min(b - a for times in received.values() for a, b in zip(times, times[1:])) > resend_after_s - 0.05
+    assert sender.resent == sum(map(len, received.values())) <= RESEND_BATCH * (1 + elapsed_s / resend_after_s)
 
 
-def test_an_outbox_written_before_last_sent_opens_and_its_entries_are_due(tmp_path):
-    """An outbox file of the layout before ``last_sent`` (its own application id, the old table) gets
-    the column, 0 for every entry, and keeps its entries and acknowledgements."""
-    path = tmp_path / "old.outbox"
+def _outbox_file(path, *, with_last_sent: bool, entries: int = 2) -> None:
+    """An outbox file as an older rollmap wrote it: before ``last_sent`` (no such column), or with it
+    and its index (commit aec18cf, which stored each entry's send time), holding ``entries`` entries
+    of run-a from seq 3 (1 KB each) and run-a acknowledged up to seq 2."""
+    column = ", last_sent REAL NOT NULL DEFAULT 0" if with_last_sent else ""
     with sqlite3.connect(path) as db:
         db.execute(f"PRAGMA application_id = {OUTBOX_APPLICATION_ID}")
-        db.executescript("""
+        db.executescript(f"""
+            PRAGMA journal_mode=WAL;
             CREATE TABLE outbox (id INTEGER PRIMARY KEY AUTOINCREMENT, run_id TEXT NOT NULL, seq INTEGER NOT NULL,
-                                 payload BLOB NOT NULL, UNIQUE (run_id, seq));
+                                 payload BLOB NOT NULL{column}, UNIQUE (run_id, seq));
             CREATE TABLE acked (run_id TEXT PRIMARY KEY, seq INTEGER NOT NULL);
-            INSERT INTO outbox (run_id, seq, payload) VALUES ('run-a', 3, x'01'), ('run-a', 4, x'02');
             INSERT INTO acked VALUES ('run-a', 2);""")
+        if with_last_sent:
+            db.execute("CREATE INDEX outbox_last_sent ON outbox (last_sent, id)")
+        db.executemany("INSERT INTO outbox (run_id, seq, payload) VALUES ('run-a', ?, ?)",
+                       ((seq, b"%04d" % seq + bytes(1020)) for seq in range(3, 3 + entries)))
     db.close()
+
+
+def _written(path) -> tuple[int, int, int]:
+    """What writing to an outbox changes: its file's size and mtime, and its WAL's size."""
+    wal = path.with_name(path.name + "-wal")
+    return path.stat().st_size, path.stat().st_mtime_ns, wal.stat().st_size if wal.exists() else 0
+
+
+@pytest.mark.parametrize("with_last_sent", [False, True], ids=["before-last_sent", "with-last_sent"])
+def test_outbox_files_of_both_older_layouts_open_and_their_entries_are_resent(
+        service_children, tmp_path, free_port, with_last_sent):
+    """A file from before ``last_sent`` and one from aec18cf (the column and its index, now unused)
+    open unchanged: their entries and acknowledgements are kept, new entries are stored, and what
+    they hold goes out at the publisher's first tick (left by a previous process: due at once)."""
+    _, endpoint = start_router(service_children, tmp_path, free_port)
+    path = tmp_path / "old.outbox"
+    _outbox_file(path, with_last_sent=with_last_sent)
     box = Outbox(path)
-    assert [(e.seq, e.payload) for e in box.due(0.0, 10)] == [(3, b"\x01"), (4, b"\x02")]
+    assert [(e.seq, e.payload[:4]) for e in box.pending()] == [(3, b"0003"), (4, b"0004")]
     assert box.acked_seq("run-a") == 2
-    assert box.add("run-a", 5, b"\x03") and not box.add("run-a", 2, b"acked")
-    assert [e.seq for e in box.due(0.0, 10)] == [3, 4]  # seq 5 was just stored: sent now, not due
+    assert box.add("run-a", 5, b"0005") and not box.add("run-a", 2, b"acked")
+    received: list[tuple[float, bytes]] = []
+    with zenoh.open(client_config(endpoint)) as session:
+        sub = session.declare_subscriber(keys.robot_key("r1", "observation"),
+                                         lambda s: received.append((time.monotonic(), s.payload.to_bytes()[:4])))
+        time.sleep(0.5)
+        t0 = time.monotonic()
+        sender = OutboxPublisher(session, "r1", box, resend_after_s=5.0, tick_s=0.02)
+        time.sleep(0.5)
+        sender.close()
+        sub.undeclare()
+    assert sorted(body for _, body in received) == [b"0003", b"0004", b"0005"]
+    assert max(t for t, _ in received) - t0 < 0.3
     assert box.ack("run-a", -1, [(4, 5)]) == 2 and [e.seq for e in box.pending()] == [3]
     box.close()
     box = Outbox(path)
     assert [e.seq for e in box.pending()] == [3]
     box.close()
+
+
+def test_a_backlog_outbox_opens_without_rewriting_its_rows(service_children, tmp_path, free_port):
+    """20,000 entries (20 MB) left by aec18cf: the outbox and its publisher start without writing to
+    the file (its WAL stays empty). Before, the start made every entry due with an UPDATE of every row,
+    which copied the whole outbox into the WAL (52.6 MB at 50,000), so a robot with a backlog on a
+    nearly full disk could not start."""
+    _, endpoint = start_router(service_children, tmp_path, free_port)
+    path = tmp_path / "backlog.outbox"
+    _outbox_file(path, with_last_sent=True, entries=20_000)
+    before = _written(path)
+    with zenoh.open(client_config(endpoint)) as session:
+        t0 = time.monotonic()
+        box = Outbox(path)
+        sender = OutboxPublisher(session, "r1", box)
+        started_s = time.monotonic() - t0
+        assert _written(path) == before and len(box) == 20_000
+        sender.close()
+    box.close()
+    assert started_s < 0.5
+
+
+def test_resending_writes_nothing_to_the_outbox_while_the_mapper_is_away(service_children, tmp_path, free_port):
+    """No acknowledgement comes for 2,000 entries: 1.5 s of re-sends (resend_after_s 0.3 s) leave the
+    outbox's file and WAL exactly as they were, since send times live in memory. Before, each tick
+    rewrote the 500 rows it re-sent in an fsync'd transaction (88 MB in 12 s with 20,000 pending)."""
+    _, endpoint = start_router(service_children, tmp_path, free_port)
+    path = tmp_path / "r1.outbox"
+    box = Outbox(path)
+    for seq in range(2000):
+        box.add("run", seq, b"%04d" % seq + bytes(1020))
+    with zenoh.open(client_config(endpoint)) as session:
+        before = _written(path)
+        assert before[2] > 2000 * 1024  # the entries are in the WAL: a write would grow it
+        sender = OutboxPublisher(session, "r1", box, resend_after_s=0.3, tick_s=0.02)
+        time.sleep(1.5)
+        sender.close()
+        after = _written(path)
+    box.close()
+    assert after == before
+    assert sender.resent >= RESEND_BATCH * (1 + 1.0 / 0.3)  # the budget's rate, 500 + 1667 / s, went out

@@ -226,8 +226,8 @@ def observation_log_likelihoods(
 
     A window shorter than the terrain's calibration windows (``duration_s``) gets the covariance
     scaled up by the ratio (means and spectra average over fewer samples). Rows with a non-finite
-    feature (a 3 dB read-off that measured no corner) carry no terrain evidence: on their own they
-    are ``unknown``; `TerrainClassifier` with smoothing gives them no weight at all (`no_evidence`).
+    feature (a 3 dB read-off that measured no corner) carry no terrain evidence: they are
+    ``unknown``, and `TerrainClassifier`'s filter carries its belief through them (`no_evidence`).
     """
     k = classes.dim
     scale = np.ones((len(x), len(classes.names)))
@@ -287,12 +287,16 @@ class Classification:
         }
 
 
-def no_evidence(x: np.ndarray, log_lik: np.ndarray) -> np.ndarray:
-    """The filter's log-likelihoods: a window with a non-finite feature is a missing observation,
-    equally likely under every state, so the filter carries its belief through it (decaying with
-    the distance driven) instead of being reset to a certain ``unknown``. A window of the paper method
-    whose 3 dB read-off found no corner used to wipe out a p(gravel) of 0.99 before it."""
-    return np.where(np.all(np.isfinite(x), axis=1)[:, None], log_lik, 0.0)
+def no_evidence(x: np.ndarray) -> np.ndarray:
+    """Rows of ``x`` with a non-finite feature: windows that say nothing about the terrain.
+
+    For the filter such a window is a missing observation, equally likely under every state, so it
+    carries its belief through it (decaying with the distance driven) instead of being reset to a
+    certain ``unknown``: a window of the paper method whose 3 dB read-off found no corner used to
+    wipe out a p(gravel) of 0.99 before it. The window itself is still reported ``unknown``: a
+    label it gives no evidence for would be a guess (at a run's start, a uniform belief's first
+    state), and the mapper would fuse it as evidence."""
+    return ~np.all(np.isfinite(x), axis=1)
 
 
 @dataclass
@@ -337,8 +341,11 @@ class TerrainClassifier:
         if self.smooth:
             steps = self._step_distances(windows)
             prior = uniform if self.log_state is None else self.log_state
-            log_post = forward_filter(no_evidence(x, log_lik), switch_probability(steps, self.patch_length_m), prior)
-            self.log_state = log_post[-1]
+            missing = no_evidence(x)
+            log_post = forward_filter(np.where(missing[:, None], 0.0, log_lik),
+                                      switch_probability(steps, self.patch_length_m), prior)
+            self.log_state = log_post[-1].copy()
+            log_post[missing] = log_lik[missing]  # reported as they are on their own: unknown
         else:
             log_post = log_lik + uniform
             log_post = log_post - logsumexp(log_post, axis=1, keepdims=True)

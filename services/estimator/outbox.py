@@ -7,7 +7,8 @@ is lost with the robot process and bounded. With the outbox, what the mapper has
 re-sent, after a partition of any length, a router or mapper restart, a disk-full mapper or a robot
 restart; the mapper applies each ``(robot, run, seq)`` once, so re-sending is always safe.
 
-- `Outbox`: the SQLite store (one file per robot): ``add``, ``ack``, ``pending``, ``due``. Thread-safe.
+- `Outbox`: the SQLite store (one file per robot): ``add``, ``ack``, ``pending``, ``after`` (the re-sends'
+  cursor), ``acknowledged``. Thread-safe.
   A write it cannot make (disk full, file unwritable) raises `OutboxError`, naming the file.
 - `OutboxPublisher`: the Zenoh shell. ``send(run_id, seq, payload)`` stores and hands the payload to
   its own thread, which publishes through `services.mapper.client.observation_publisher` (so the

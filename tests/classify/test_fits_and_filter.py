@@ -191,10 +191,12 @@ def test_a_shorter_window_gets_a_proportionally_wider_gate():
     assert d2[1] == pytest.approx(d2[0] / 2)
 
 
-def test_a_window_without_a_cutoff_keeps_the_filters_belief():
+def test_a_window_without_a_cutoff_is_unknown_and_the_filter_keeps_its_belief():
     """The paper method needs the 3 dB cutoff; a window whose read-off measured no corner (null) is
-    `unknown` on its own, but along a path it is a missing observation: the filter keeps calling the
-    surface it was sure of (it used to reset to a certain `unknown`, wiping out p(gravel) = 0.99)."""
+    `unknown`, first of a run or not, but for the filter it is a missing observation: the belief
+    it had (p(gravel) 0.99) carries through it to the next window, decaying only with the distance
+    driven (it used to be reset to a certain `unknown`; for a while the null window itself then
+    took the carried or, at a run's start, a uniform belief's first label, a guess)."""
     library = load_library(FLEET_LIBRARY)
     gravel = library.terrains["gravel"]
 
@@ -203,9 +205,11 @@ def test_a_window_without_a_cutoff_keeps_the_filters_belief():
         return SimpleNamespace(cr=gravel.cr_mean, cutoff_hz=cutoff_hz, distance_m=0.75, t_start_s=2.5 * i,
                                t_end_s=2.5 * (i + 1), start_pose=(x0, 0.0, 0.0), end_pose=(x0 + 0.75, 0.0, 0.0))
 
-    windows = [window(i, math.nan if i == 3 else gravel.cutoff_hz_mean) for i in range(6)]
+    windows = [window(i, math.nan if i in (0, 3) else gravel.cutoff_hz_mean) for i in range(6)]
     smoothed = TerrainClassifier(library, method="paper").classify(windows)
-    alone = TerrainClassifier(library, method="paper", smooth=False).classify(windows)
-    assert [c.label for c in smoothed] == ["gravel"] * 6
-    assert smoothed[3].probabilities["gravel"] > 0.8
-    assert alone[3].label == UNKNOWN and alone[3].probabilities[UNKNOWN] == pytest.approx(1.0)
+    assert [c.label for c in smoothed] == [UNKNOWN, "gravel", "gravel", UNKNOWN, "gravel", "gravel"]
+    assert smoothed[0].probabilities[UNKNOWN] == smoothed[3].probabilities[UNKNOWN] == pytest.approx(1.0)
+    carried = TerrainClassifier(library, method="paper")
+    carried.classify(windows[:4])  # ends on the window without a cutoff
+    belief = dict(zip(carried.states, np.exp(carried.log_state)))
+    assert max(belief, key=belief.get) == "gravel" and belief["gravel"] > 0.8

@@ -208,6 +208,18 @@ def mahalanobis_sq(x: np.ndarray, classes: GaussianClasses) -> np.ndarray:
     return np.einsum("nki,kij,nkj->nk", diff, classes.inv_covs, diff)
 
 
+def no_evidence(x: np.ndarray) -> np.ndarray:
+    """Rows of ``x`` with a non-finite feature: windows that say nothing about the terrain.
+
+    For the filter such a window is a missing observation, equally likely under every state, so it
+    carries its belief through it (decaying with the distance driven) instead of being reset to a
+    certain ``unknown``: a window of the paper method whose 3 dB read-off found no corner used to
+    wipe out a p(gravel) of 0.99 before it. The window itself is still reported ``unknown``: a
+    label it gives no evidence for would be a guess (at a run's start, a uniform belief's first
+    state), and the mapper would fuse it as evidence."""
+    return ~np.all(np.isfinite(x), axis=1)
+
+
 def observation_log_likelihoods(
     x: np.ndarray, classes: GaussianClasses, duration_s: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -234,7 +246,7 @@ def observation_log_likelihoods(
     if duration_s is not None and classes.window_s is not None:
         ratio = classes.window_s[None, :] / np.asarray(duration_s, dtype=float)[:, None]
         scale = np.where(np.isfinite(ratio), np.maximum(ratio, 1.0), 1.0)
-    finite = np.all(np.isfinite(x), axis=1)
+    finite = ~no_evidence(x)
     d2 = mahalanobis_sq(np.where(finite[:, None], x, 0.0), classes) / scale  # non-finite rows: replaced below
     norm = -0.5 * (classes.log_dets[None, :] + k * np.log(scale) + k * math.log(2 * math.pi))
     ll = norm - 0.5 * d2
@@ -285,18 +297,6 @@ class Classification:
             "method": self.method,
             "mahalanobis_nearest": self.mahalanobis_nearest if math.isfinite(self.mahalanobis_nearest) else None,
         }
-
-
-def no_evidence(x: np.ndarray) -> np.ndarray:
-    """Rows of ``x`` with a non-finite feature: windows that say nothing about the terrain.
-
-    For the filter such a window is a missing observation, equally likely under every state, so it
-    carries its belief through it (decaying with the distance driven) instead of being reset to a
-    certain ``unknown``: a window of the paper method whose 3 dB read-off found no corner used to
-    wipe out a p(gravel) of 0.99 before it. The window itself is still reported ``unknown``: a
-    label it gives no evidence for would be a guess (at a run's start, a uniform belief's first
-    state), and the mapper would fuse it as evidence."""
-    return ~np.all(np.isfinite(x), axis=1)
 
 
 @dataclass

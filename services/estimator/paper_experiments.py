@@ -43,7 +43,7 @@ from services.estimator.twin.world import WORLD_DIR
 PAPER_SPEEDS_MPS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
 PAPER_TERRAINS = ("polished_cement", "tar_road", "rubber_carpet", "gravel", "grass", "sand")
 TABLE1_TERRAINS = ("tar_road", "polished_cement")
-FRICTION_TERMS = ("coulomb_pos_nm", "coulomb_neg_nm", "viscous_nms_per_rad")
+FRICTION_TERMS = tuple(Friction.model_fields)
 # Not in any library: tar road's C_r with a gravel-like texture (rough, 6 Hz corner).
 LOOKALIKE_TERRAIN = ("rolled_gravel", 0.020, 6.0, 0.25)
 

@@ -194,8 +194,9 @@ class Twin:
         that drives the plant beyond any physical value must not write a log of garbage counts."""
         counts_per_wheel_rad = self._plant[:, P_GEAR] * self._plant[:, P_COUNTS_PER_RAD]
         with np.errstate(invalid="ignore", over="ignore"):
-            bad = ~np.isfinite(np.column_stack([out[k] for k in ("iref", "pose", "roll", "wspeed", "ecc", "current")]))
-            bad = bad.any(axis=1) | ~(np.abs(out["wangle"]) * counts_per_wheel_rad < COUNT_LIMIT).all(axis=1)
+            bad = ~(np.abs(out["wangle"]) * counts_per_wheel_rad < COUNT_LIMIT).all(axis=1)
+            for k in ("iref", "pose", "roll", "wspeed", "ecc", "current"):  # each in place: no stacked copy
+                bad |= ~np.isfinite(out[k]).all(axis=1)
         if bad.any():
             k = int(np.argmax(bad))
             raise ValueError(

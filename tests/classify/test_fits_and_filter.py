@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -25,8 +24,7 @@ from services.estimator.library import (
     load_library,
     save_library,
 )
-
-FLEET_LIBRARY = Path(__file__).resolve().parents[2] / "services/estimator/libraries/twin_fleet.toml"
+from services.estimator.fleet_library import FLEET_LIBRARY
 
 
 def test_friction_fit_recovers_asymmetric_coulomb_and_viscous():
@@ -145,7 +143,6 @@ def test_a_singular_covariance_from_fewer_windows_than_features_loads_and_classi
     import tomli_w
 
     from services.estimator.classify import RICH_FEATURES, gaussian_classes
-    from services.estimator.fleet_library import FLEET_LIBRARY
 
     # the fewest windows `calibrate terrain` takes (3) give a covariance of rank 2 over six features
     x = np.random.default_rng(0).normal(size=(3, len(RICH_FEATURES)))

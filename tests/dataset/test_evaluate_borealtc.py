@@ -68,13 +68,17 @@ def test_stretch_windows_train_only_on_terrains_that_runs_have(tmp_path):
     assert np.array_equal(prepared.stretch_features, mixed_features[:10], equal_nan=True)  # the MIXED run's first 10 window starts
 
 
+def _two_terrains(root: Path, n_rows: int = 70) -> None:
+    for terrain in ("ICE", "SNOW"):
+        for run in ("pro_00", "pro_01"):
+            write_csv(root / terrain / f"{run}.csv", HEADER, wheel_rows(n_rows))
+
+
 def test_progress_counts_the_folds_that_run(tmp_path):
     """Two runs per terrain cap the grouped protocol at 2 folds whatever is asked; the progress
     total says so from the first step: 3 + 3 published (with and without stretches), 2 + 2
     grouped, 1 MIXED run."""
-    for terrain in ("ICE", "SNOW"):
-        for run in ("pro_00", "pro_01"):
-            write_csv(tmp_path / terrain / f"{run}.csv", HEADER, wheel_rows(110))
+    _two_terrains(tmp_path, 110)
     write_csv(tmp_path / "MIXED" / "pro_00.csv", HEADER + ",terrain", [f"{row},SNOW" for row in wheel_rows(40)])
     mapping, profile = load_mapping_and_profile(None)
     steps: list[tuple[str, int]] = []
@@ -82,12 +86,6 @@ def test_progress_counts_the_folds_that_run(tmp_path):
     assert [total for _, total in steps] == [11] * 11
     assert [result["n_folds"] for result in report["protocols"].values()] == [3, 3, 2, 2]
     assert steps[-1][0] == "mixed run MIXED/pro_00"
-
-
-def _two_terrains(root: Path, n_rows: int = 70) -> None:
-    for terrain in ("ICE", "SNOW"):
-        for run in ("pro_00", "pro_01"):
-            write_csv(root / terrain / f"{run}.csv", HEADER, wheel_rows(n_rows))
 
 
 def _evaluate_json(root: Path, capsys) -> tuple[dict, str]:

@@ -148,8 +148,7 @@ def test_max_runs_per_terrain_keeps_the_first_runs_and_refuses_counts_below_one(
 
 def test_files_that_are_not_utf8_text_are_rejected_by_line_and_the_others_load(tmp_path):
     """A gzip or a Latin-1 export is one rejected file naming the line of its first undecodable byte."""
-    good = "\n".join([HEADER, *wheel_rows(40)]) + "\n"
-    write_csv(tmp_path / "SNOW" / "pro_00.csv", HEADER, wheel_rows(40))
+    good = write_csv(tmp_path / "SNOW" / "pro_00.csv", HEADER, wheel_rows(40)).read_text()
     (tmp_path / "ICE").mkdir()
     (tmp_path / "ICE" / "pro_00.csv").write_bytes(gzip.compress(good.encode()))
     latin1 = good.replace("0.31\n", "0.31 \xe9\n", 3).replace(" \xe9", "", 2)  # only the third row's é stays

@@ -10,6 +10,7 @@ import time
 
 import zenoh
 
+from rollmap.supervisor import wait_until
 from schemas import keys
 from services.estimator.outbox import DROPPED, Outbox, OutboxPublisher
 from services.mapper.client import query_json
@@ -107,9 +108,7 @@ def test_a_robot_back_long_after_with_what_the_mapper_holds_is_acknowledged(serv
         time.sleep(0.5)
         for body in bodies:
             publisher.put(body)
-        deadline = time.monotonic() + 10
-        while _stats(session)["observations_applied"] < 10 and time.monotonic() < deadline:
-            time.sleep(0.1)
+        wait_until(lambda: _stats(session)["observations_applied"] >= 10, timeout_s=10, every_s=0.1)
         publisher.undeclare()
     mapper.stop()
     with sqlite3.connect(db) as con:

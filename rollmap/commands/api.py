@@ -31,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
 
     import uvicorn
 
-    from services.api.app import create_app, zenoh_client_config
+    from services.api.app import create_app
     from services.api.settings import ApiSettings
     from services.logging_setup import configure_from_args
     from services.security import CredentialsError
@@ -45,9 +45,8 @@ def run(args: argparse.Namespace) -> int:
         "offline_debounce_s": args.offline_debounce,
     }
     settings = ApiSettings(**{k: v for k, v in overrides.items() if v is not None})
-    try:  # the credentials are checked here too: in the app's lifespan uvicorn makes a bad file a traceback
-        zenoh_client_config(settings)
-        app = create_app(settings)  # reads the API token files
+    try:  # not in the app's lifespan, where uvicorn makes a bad file a traceback
+        app = create_app(settings)  # reads the Zenoh credentials and the API token files
     except CredentialsError as exc:
         print(f"rollmap api: {exc}", file=sys.stderr)
         return 2

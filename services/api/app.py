@@ -47,10 +47,11 @@ def zenoh_client_config(settings: ApiSettings) -> zenoh.Config:
 
 def create_app(settings: ApiSettings | None = None) -> FastAPI:
     settings = settings or ApiSettings()
+    config = zenoh_client_config(settings)  # now, so that a bad credentials file is an error before serving
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
-        with open_link(settings, zenoh_client_config(settings)) as link:
+        with open_link(settings, config) as link:
             app.state.link = link
             yield
 

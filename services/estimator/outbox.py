@@ -340,12 +340,10 @@ class OutboxPublisher:
             self._cursor = entry.row_id
             if entry.row_id in self._sent_at:
                 continue  # sent within resend_after_s
-            if entry.row_id > self._seen_id:
-                self._mark_sent(entry.row_id, now)  # not handed to the sender thread yet: fresh
-                continue
-            self._publisher.put(entry.payload)
+            if entry.row_id <= self._seen_id:  # above it: not handed to the sender thread yet, fresh
+                self._publisher.put(entry.payload)
+                resent += 1
             self._mark_sent(entry.row_id, now)
-            resent += 1
         else:
             if len(batch) < RESEND_BATCH:
                 self._cursor = 0  # the end of the outbox: the next ones start again at its oldest

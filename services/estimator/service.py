@@ -407,6 +407,7 @@ def serve(
     if acked >= 0:
         log.warning("run %s was already acknowledged up to seq %d: those seqs are not sent again",
                     run.config.run_id, acked)
+    sender = OutboxPublisher(session, rid, outbox)
     publishers = {
         "torque": session.declare_publisher(keys.robot_key(rid, "torque")),
         "pose": session.declare_publisher(keys.robot_key(rid, "pose")),
@@ -426,10 +427,8 @@ def serve(
 
     token = session.liveliness().declare_token(keys.alive_key(rid))
     pacer = Pacer(time_scale, stop)
-    sender: OutboxPublisher | None = None
     try:
-        try:  # built in here: an `OutboxError` while it starts is an error status too
-            sender = OutboxPublisher(session, rid, outbox)
+        try:
             send([run.status("starting")])
             for chunk in chunks:
                 if stop.is_set():
@@ -457,8 +456,7 @@ def serve(
         token.undeclare()
         for publisher in publishers.values():
             publisher.undeclare()
-        if sender is not None:
-            sender.close()
+        sender.close()
     left = outbox.pending_runs()
     if left:
         log.warning("not acknowledged by the mapper, kept in %s for the next start: %s", outbox.path,

@@ -183,6 +183,19 @@ class PreparedDataset:
         return np.vstack([self.features[r][s] for r, s in zip(w.run_index[index], w.start[index])])
 
     @property
+    def window_labels(self) -> np.ndarray:
+        """Each window's terrain as ``str``, the type the classifier is trained and scored with."""
+        return self.windows.label.astype(str)
+
+    def training_set(self, index: np.ndarray, *, with_stretches: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Feature rows and labels of windows ``index``, then every stretch window with ``with_stretches``:
+        one place builds what the protocol folds and the row-labelled runs' classifier train on."""
+        x, y = self.window_matrix(index), self.window_labels[index]
+        if with_stretches:
+            return np.vstack([x, self.stretch_features]), np.concatenate([y, self.stretch_labels])
+        return x, y
+
+    @property
     def windows_per_partition(self) -> int:
         """Window starts inside one partition at a one-sample stride."""
         return self.partitions.length - self.windows.length + 1
@@ -193,31 +206,34 @@ class PreparedDataset:
         return np.vstack([self.features[p.run_index[i]][p.start[i] : p.start[i] + n] for i in partitions])
 
 
-def _skip(run: WheelRun, reason: str) -> dict:
-    return {"run": run.run_id, "source": run.source, "reason": reason}
+def _long_enough(runs: list[WheelRun], n_samples: int, unit: str) -> tuple[list[WheelRun], list[dict]]:
+    """The runs of at least ``n_samples`` (one ``unit``), and a ``skipped_runs`` entry for each shorter one."""
+    reason = f"shorter than one {unit} ({n_samples} samples)"
+    skipped = [
+        {"run": run.run_id, "source": run.source, "reason": f"{run.n_samples} samples, {reason}"}
+        for run in runs
+        if run.n_samples < n_samples
+    ]
+    return [run for run in runs if run.n_samples >= n_samples], skipped
 
 
 def prepare(dataset: Dataset, mapping: DatasetMapping, profile: RobotProfile) -> PreparedDataset:
     period = mapping.timing.sample_period_s
     window = samples_for(WINDOW_S, period)
     partition = samples_for(PARTITION_S, period)
-    skipped = [
-        _skip(run, f"{run.n_samples} samples, shorter than one {PARTITION_S} s partition ({partition} samples)")
-        for run in dataset.runs
-        if run.n_samples < partition
-    ] + [
-        _skip(run, f"{run.n_samples} samples, shorter than one {WINDOW_S} s window ({window} samples)")
-        for run in dataset.mixed
-        if run.n_samples < window
-    ]
-    runs = [run for run in dataset.runs if run.n_samples >= partition]
+    runs, skipped = _long_enough(dataset.runs, partition, f"{PARTITION_S} s partition")
+    long_mixed, skipped_mixed = _long_enough(dataset.mixed, window, f"{WINDOW_S} s window")
     if not runs:
         raise ValueError(f"{dataset.root}: no run is as long as one {PARTITION_S} s partition ({partition} samples)")
-    features = [run_window_features(wheel_signals(run, profile, mapping.current, period), window) for run in runs]
+
+    def window_features(run: WheelRun) -> np.ndarray:
+        return run_window_features(wheel_signals(run, profile, mapping.current, period), window)
+
+    features = [window_features(run) for run in runs]
     terrains = sorted({r.terrain for r in runs})
     names = feature_names(window, period)
-    mixed_runs = [run for run in dataset.mixed if run.row_labels is not None and run.n_samples >= window]
-    mixed_features = [run_window_features(wheel_signals(run, profile, mapping.current, period), window) for run in mixed_runs]
+    mixed_runs = [run for run in long_mixed if run.row_labels is not None]
+    mixed_features = [window_features(run) for run in mixed_runs]
     # Row labels naming a terrain that no run has are never tested, so they do not train either.
     stretch_features, stretch_labels = [np.empty((0, len(names)))], [np.empty(0, str)]
     for run, run_features in zip(mixed_runs, mixed_features):
@@ -238,11 +254,30 @@ def prepare(dataset: Dataset, mapping: DatasetMapping, profile: RobotProfile) ->
         stretch_labels=np.concatenate(stretch_labels),
         mixed_runs=mixed_runs,
         mixed_features=mixed_features,
-        skipped_runs=skipped,
+        skipped_runs=skipped + skipped_mixed,
     )
 
 
-def protocol_folds(prepared: PreparedDataset, protocol: str, n_folds: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
+def _fit_predict(
+    x_train: np.ndarray, y_train: np.ndarray, seed: int, *x_tests: np.ndarray
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The classes of the classifier fitted on ``(x_train, y_train)`` and its class probabilities of
+    each of ``x_tests``. One function for the protocol folds and the row-labelled runs, so both fit
+    and predict alike: on one thread (BLAS and OpenMP pools too), as the README's CPU times were taken."""
+    with threadpool_limits(1):
+        model = make_classifier(seed).fit(x_train, y_train)
+        return np.asarray(model.classes_), [model.predict_proba(x) for x in x_tests]
+
+
+def _pooled_metrics(folds: list[tuple[np.ndarray, np.ndarray]], labels: list[str]) -> tuple[dict, list[float]]:
+    """``classification_metrics`` over every fold's ``(truth, predicted)`` together, and each fold's accuracy."""
+    truth, predicted = (np.concatenate(column) for column in zip(*folds))
+    return classification_metrics(truth, predicted, labels), [float(np.mean(p == t)) for t, p in folds]
+
+
+def protocol_folds(
+    prepared: PreparedDataset, protocol: str, n_folds: int, seed: int
+) -> list[tuple[np.ndarray, np.ndarray]]:
     """(train, test) partition indices of each fold of ``protocol`` ("published" or "grouped")."""
     parts = prepared.partitions
     if protocol == "published":
@@ -266,41 +301,30 @@ def evaluate_protocol(
     windows."""
     parts = prepared.partitions
     run_ids = np.array([r.run_id for r in prepared.runs])
-    y = prepared.windows.label.astype(str)
+    y = prepared.window_labels
     y_part = parts.label.astype(str)
     n_per_part = prepared.windows_per_partition
-    truth, predicted, fold_accuracy, shared_runs = [], [], [], 0
-    part_truth, part_predicted, part_fold_accuracy = [], [], []
+    window_folds, partition_folds, shared_runs = [], [], 0
     for k, (train_parts, test_parts) in enumerate(folds):
         train, test = fold_windows(prepared.windows, train_parts, test_parts)
         shared_runs += len(set(run_ids[parts.run_index[train_parts]]) & set(run_ids[parts.run_index[test_parts]]))
-        x_train, y_train = prepared.window_matrix(train), y[train]
-        if train_on_stretches:
-            x_train = np.vstack([x_train, prepared.stretch_features])
-            y_train = np.concatenate([y_train, prepared.stretch_labels])
-        with threadpool_limits(1):
-            model = make_classifier(seed + k).fit(x_train, y_train)
-            proba = model.predict_proba(prepared.window_matrix(test))
-            part_proba = model.predict_proba(prepared.partition_window_matrix(test_parts))
-        classes = np.asarray(model.classes_)
-        pred = classes[proba.argmax(axis=1)]
+        x_train, y_train = prepared.training_set(train, with_stretches=train_on_stretches)
+        classes, (proba, part_proba) = _fit_predict(
+            x_train, y_train, seed + k, prepared.window_matrix(test), prepared.partition_window_matrix(test_parts)
+        )
+        window_folds.append((y[test], classes[proba.argmax(axis=1)]))
         part_pred = classes[part_proba.reshape(len(test_parts), n_per_part, -1).mean(axis=1).argmax(axis=1)]
-        truth.append(y[test])
-        predicted.append(pred)
-        fold_accuracy.append(float(np.mean(pred == y[test])))
-        part_truth.append(y_part[test_parts])
-        part_predicted.append(part_pred)
-        part_fold_accuracy.append(float(np.mean(part_pred == y_part[test_parts])))
+        partition_folds.append((y_part[test_parts], part_pred))
         if progress:
             progress(f"{protocol}{' + stretches' if train_on_stretches else ''} fold {k + 1}/{len(folds)}")
-    report = classification_metrics(np.concatenate(truth), np.concatenate(predicted), prepared.labels)
-    per_partition = classification_metrics(np.concatenate(part_truth), np.concatenate(part_predicted), prepared.labels)
+    report, fold_accuracy = _pooled_metrics(window_folds, prepared.labels)
+    per_partition, part_fold_accuracy = _pooled_metrics(partition_folds, prepared.labels)
     per_partition.update(fold_accuracy=part_fold_accuracy, windows_per_partition=n_per_part)
     report.update(
         protocol=protocol,
         n_folds=len(folds),
         fold_accuracy=fold_accuracy,
-        n_windows=int(sum(len(t) for t in truth)),
+        n_windows=int(sum(len(t) for t, _ in window_folds)),
         n_partitions=len(parts),
         n_runs=len(prepared.runs),
         run_fold_overlaps=shared_runs,
@@ -310,10 +334,13 @@ def evaluate_protocol(
     return report
 
 
-def path_distance_m(run: WheelRun, sample_period_s: float, track_width_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def path_distance_m(
+    run: WheelRun, sample_period_s: float, track_width_m: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Cumulative distance travelled and the dead-reckoned x, y (eq. (16)-(18)), per sample."""
     v = run.speed_mps.mean(axis=1)
-    yaw = np.concatenate([[0.0], np.cumsum((run.speed_mps[1:, 1] - run.speed_mps[1:, 0]) / track_width_m * sample_period_s)])
+    yaw_rate = (run.speed_mps[1:, 1] - run.speed_mps[1:, 0]) / track_width_m
+    yaw = np.concatenate([[0.0], np.cumsum(yaw_rate * sample_period_s)])
     mid_yaw = np.concatenate([[0.0], 0.5 * (yaw[1:] + yaw[:-1])])
     step = v * sample_period_s
     step[0] = 0.0
@@ -339,7 +366,8 @@ def labelled_transitions(row_labels: np.ndarray, distance_m: np.ndarray) -> list
     out = []
     for (_, end, a), (start, _, b) in zip(segs, segs[1:]):
         if a != b:
-            out.append({"from": a, "to": b, "distance_m": float(0.5 * (distance_m[end] + distance_m[start])), "sample": (end + start) // 2})
+            distance = float(0.5 * (distance_m[end] + distance_m[start]))
+            out.append({"from": a, "to": b, "distance_m": distance, "sample": (end + start) // 2})
     return out
 
 
@@ -403,11 +431,7 @@ def evaluate_mixed(
     run, feats = prepared.mixed_runs[index], prepared.mixed_features[index]
     period = prepared.sample_period_s
     window = prepared.windows.length
-    y = prepared.windows.label.astype(str)
-    with threadpool_limits(1):
-        model = make_classifier(seed).fit(prepared.window_matrix(np.arange(len(y))), y)
-        proba = model.predict_proba(feats)
-    classes = np.asarray(model.classes_)
+    classes, (proba,) = _fit_predict(*prepared.training_set(np.arange(prepared.windows.label.size)), seed, feats)
     # The 5 s decision: mean probability of the windows inside the centred partition span.
     partition_proba = uniform_filter1d(proba, size=prepared.windows_per_partition, axis=0, mode="nearest")
     switch_cost = float(np.log(TERRAIN_STRETCH_S / period))
@@ -431,18 +455,21 @@ def evaluate_mixed(
     truth = run.row_labels[labelled].astype(str)
     labels = sorted(set(prepared.labels) | set(truth))
     decoded_metrics = classification_metrics(truth, decoded[labelled].astype(str), labels)
+
+    def accuracy(sample_label: np.ndarray) -> float | None:
+        return _ratio(np.sum(sample_label[labelled].astype(str) == truth), truth.size)
+
     sweep = []
     for cost in SWITCH_COST_SWEEP:
         swept = sample_labels(viterbi_labels(partition_proba, cost))
-        accuracy = _ratio(np.sum(swept[labelled].astype(str) == truth), truth.size)
-        sweep.append({"switch_cost": cost, "accuracy": accuracy, **transitions(swept)})
+        sweep.append({"switch_cost": cost, "accuracy": accuracy(swept), **transitions(swept)})
     return {
         "run": run.run_id,
         "n_labelled_samples": int(labelled.sum()),
         "path_length_m": float(distance_m[-1]),
         "terrain_stretch_s": TERRAIN_STRETCH_S,
         "switch_cost": switch_cost,
-        "accuracy_raw_windows": _ratio(np.sum(raw_label[labelled].astype(str) == truth), truth.size),
+        "accuracy_raw_windows": accuracy(raw_label),
         "accuracy_decoded": decoded_metrics["accuracy"],
         "decoded": decoded_metrics,
         "transition_tolerance_m": transition_tolerance_m,

@@ -23,7 +23,6 @@ import argparse
 import asyncio
 import json
 import math
-import shutil
 import sys
 import tempfile
 import threading
@@ -189,59 +188,61 @@ def main(argv: list[str] | None = None) -> int:
     from schemas import keys
     from services.zenoh_config import client_config
 
-    tmp = Path(tempfile.mkdtemp(prefix="rollmap-api-bench-"))
-    zport, aport, tport = free_tcp_port(), free_tcp_port(), free_tcp_port()
-    endpoint = f"tcp/127.0.0.1:{zport}"
-    children = []
-    try:
-        router = Child("router", rollmap_command("router", "--listen", endpoint), tmp / "router.log").start()
-        children.append(router)
-        router.wait_tcp(zport)
-        mapper = Child("mapper", rollmap_command("mapper", "--connect", endpoint, "--db", str(tmp / "map.sqlite")),
-                       tmp / "mapper.log").start()
-        children.append(mapper)
-        mapper.wait_log("mapper ready")
-        api = Child("api", rollmap_command("api", "--connect", endpoint, "--port", str(aport)), tmp / "api.log").start()
-        trivial = Child("trivial", [sys.executable, __file__, "--serve-trivial", str(tport)], tmp / "trivial.log").start()
-        children += [api, trivial]
-        api.wait_http_ok(f"http://127.0.0.1:{aport}/readyz")
-        trivial.wait_http_ok(f"http://127.0.0.1:{tport}/trivial")
+    with tempfile.TemporaryDirectory(prefix="rollmap-api-bench-", ignore_cleanup_errors=True) as tmp_dir:
+        tmp = Path(tmp_dir)  # its logs and map, removed however the run ends
+        zport, aport, tport = free_tcp_port(), free_tcp_port(), free_tcp_port()
+        endpoint = f"tcp/127.0.0.1:{zport}"
+        children = []
+        try:
+            router = Child("router", rollmap_command("router", "--listen", endpoint), tmp / "router.log").start()
+            children.append(router)
+            router.wait_tcp(zport)
+            mapper = Child("mapper", rollmap_command("mapper", "--connect", endpoint, "--db", str(tmp / "map.sqlite")),
+                           tmp / "mapper.log").start()
+            children.append(mapper)
+            mapper.wait_log("mapper ready")
+            api = Child("api", rollmap_command("api", "--connect", endpoint, "--port", str(aport)),
+                        tmp / "api.log").start()
+            trivial = Child("trivial", [sys.executable, __file__, "--serve-trivial", str(tport)],
+                            tmp / "trivial.log").start()
+            children += [api, trivial]
+            api.wait_http_ok(f"http://127.0.0.1:{aport}/readyz")
+            trivial.wait_http_ok(f"http://127.0.0.1:{tport}/trivial")
 
-        with zenoh.open(client_config(endpoint)) as session:
-            observations = list(lane_observations(args.lane_spacing))
-            for obs in observations:
-                session.put(keys.robot_key(obs.robot_id, "observation"), obs.to_json_bytes(),
-                            congestion_control=zenoh.CongestionControl.BLOCK)
-            deadline = time.monotonic() + 120
-            while time.monotonic() < deadline:
-                meta = httpx.get(f"http://127.0.0.1:{aport}/v1/map").json()
-                if meta["observations_applied"] >= len(observations):
-                    break
-                time.sleep(0.5)
-            else:
-                raise RuntimeError(f"the mapper applied only {meta['observations_applied']} of {len(observations)}")
-            cells_url = f"http://127.0.0.1:{aport}/v1/map/cells?bbox=0,0,{REGION_M:g},{REGION_M:g}"
-            body = httpx.get(cells_url)
-            n_cells, reply_bytes = len(body.json()["cells"]), len(body.content)
+            with zenoh.open(client_config(endpoint)) as session:
+                observations = list(lane_observations(args.lane_spacing))
+                for obs in observations:
+                    session.put(keys.robot_key(obs.robot_id, "observation"), obs.to_json_bytes(),
+                                congestion_control=zenoh.CongestionControl.BLOCK)
+                deadline = time.monotonic() + 120
+                while time.monotonic() < deadline:
+                    meta = httpx.get(f"http://127.0.0.1:{aport}/v1/map").json()
+                    if meta["observations_applied"] >= len(observations):
+                        break
+                    time.sleep(0.5)
+                else:
+                    raise RuntimeError(f"the mapper applied only {meta['observations_applied']} of {len(observations)}")
+                cells_url = f"http://127.0.0.1:{aport}/v1/map/cells?bbox=0,0,{REGION_M:g},{REGION_M:g}"
+                body = httpx.get(cells_url)
+                n_cells, reply_bytes = len(body.json()["cells"]), len(body.content)
 
-            stop = threading.Event()
-            updater = threading.Thread(target=keep_updating, args=(session, stop, args.updates_per_s), daemon=True)
-            updater.start()
-            try:
-                steal_cells = StealMeter()
-                cells = measure(cells_url, args.clients, args.requests_per_client)
-                steal = {"cells": steal_cells.percent()}
-                tiles = measure_tiles(f"http://127.0.0.1:{aport}", args.clients, args.requests_per_client)
-            finally:
-                stop.set()
-                updater.join()
-            steal_trivial = StealMeter()
-            baseline = measure(f"http://127.0.0.1:{tport}/trivial", args.clients, args.requests_per_client)
-            steal["trivial"] = steal_trivial.percent()
-    finally:
-        for child in reversed(children):
-            child.stop()
-        shutil.rmtree(tmp, ignore_errors=True)  # its logs and map
+                stop = threading.Event()
+                updater = threading.Thread(target=keep_updating, args=(session, stop, args.updates_per_s), daemon=True)
+                updater.start()
+                try:
+                    steal_cells = StealMeter()
+                    cells = measure(cells_url, args.clients, args.requests_per_client)
+                    steal = {"cells": steal_cells.percent()}
+                    tiles = measure_tiles(f"http://127.0.0.1:{aport}", args.clients, args.requests_per_client)
+                finally:
+                    stop.set()
+                    updater.join()
+                steal_trivial = StealMeter()
+                baseline = measure(f"http://127.0.0.1:{tport}/trivial", args.clients, args.requests_per_client)
+                steal["trivial"] = steal_trivial.percent()
+        finally:
+            for child in reversed(children):
+                child.stop()
     result = {
         "benchmark": "api_latency",
         "endpoint": "/v1/map/cells",

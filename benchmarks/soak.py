@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import json
 import subprocess
-import shutil
 import sys
 import tempfile
 import threading
@@ -148,62 +147,63 @@ def main() -> int:
     if args.warmup >= args.duration:
         parser.error("--warmup must be shorter than --duration")
 
-    tmp = Path(tempfile.mkdtemp(prefix="rollmap-soak-"))
-    port = free_tcp_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    names = robot_ids(args.robots)
-    layout = None if args.insecure else SecretsLayout(tmp / "secrets")
-    if layout is not None:
-        write_fleet_secrets(layout.root, names)
+    with tempfile.TemporaryDirectory(prefix="rollmap-soak-", ignore_cleanup_errors=True) as tmp_dir:
+        tmp = Path(tmp_dir)  # its logs, map and every credential, removed however the run ends
+        port = free_tcp_port()
+        endpoint = f"tcp/127.0.0.1:{port}"
+        names = robot_ids(args.robots)
+        layout = None if args.insecure else SecretsLayout(tmp / "secrets")
+        if layout is not None:
+            write_fleet_secrets(layout.root, names)
 
-    def creds(user: str) -> list[str]:
-        return [] if layout is None else ["--zenoh-credentials", str(layout.credential_file(user))]
+        def creds(user: str) -> list[str]:
+            return [] if layout is None else ["--zenoh-credentials", str(layout.credential_file(user))]
 
-    api_port = free_tcp_port()
-    api_env = {} if layout is None else {"ROLLMAP_API_TOKEN_FILE": str(layout.api_token_file)}
-    services = {
-        "router": Child("router", rollmap_command("router", "--listen", endpoint, *(
-            [] if layout is None else ["--zenoh-users", str(layout.users_file)])), tmp / "router.log"),
-        "mapper": Child("mapper", rollmap_command("mapper", "--connect", endpoint, "--db", str(tmp / "map.sqlite"),
-                                                  *creds("mapper")), tmp / "mapper.log"),
-        "api": Child("api", rollmap_command("api", "--connect", endpoint, "--host", "127.0.0.1", "--port",
-                                            str(api_port), *creds("api")), tmp / "api.log", env=api_env),
-    }
-    stop = threading.Event()
-    publisher = None
-    samples: dict[str, list[tuple[float, float]]] = {name: [] for name in services}
-    try:
-        services["router"].start().wait_tcp(port)
-        services["mapper"].start().wait_log("mapper ready", timeout_s=60)
-        url = f"http://127.0.0.1:{api_port}"
-        services["api"].start().wait_http_ok(f"{url}/readyz", timeout_s=60)
-        publisher = subprocess.Popen(
-            [sys.executable, __file__, "--publish", endpoint, "--robots", str(args.robots), "--rate", str(args.rate),
-             "--duration", str(args.duration), *([] if layout is None else ["--secrets", str(layout.root)])],
-            stdout=subprocess.PIPE, text=True)
-        reader = ApiReader(url, stop)
-        reader.start()
-        t0 = time.monotonic()
-        while publisher.poll() is None:
-            now = time.monotonic() - t0
-            for name, child in services.items():
-                samples[name].append((now, rss_mb(child.proc.pid)))
-            time.sleep(RSS_PERIOD_S)
-        result = json.loads(publisher.stdout.read().strip().splitlines()[-1])
-        stop.set()
-        reader.join(timeout=15)
-        with zenoh.open(client_config(endpoint, credentials_file=None if layout is None else
-                                      str(layout.credential_file("api")))) as session:
-            stats = None
-            for reply in session.get(keys.Q_STATS, timeout=10.0):
-                stats = json.loads(reply.ok.payload.to_bytes())
-    finally:
-        stop.set()
-        if publisher is not None and publisher.poll() is None:
-            publisher.kill()
-        for child in reversed(list(services.values())):
-            child.stop(timeout_s=15.0)
-        shutil.rmtree(tmp, ignore_errors=True)  # its logs, map and every credential
+        api_port = free_tcp_port()
+        api_env = {} if layout is None else {"ROLLMAP_API_TOKEN_FILE": str(layout.api_token_file)}
+        services = {
+            "router": Child("router", rollmap_command("router", "--listen", endpoint, *(
+                [] if layout is None else ["--zenoh-users", str(layout.users_file)])), tmp / "router.log"),
+            "mapper": Child("mapper", rollmap_command("mapper", "--connect", endpoint, "--db", str(tmp / "map.sqlite"),
+                                                      *creds("mapper")), tmp / "mapper.log"),
+            "api": Child("api", rollmap_command("api", "--connect", endpoint, "--host", "127.0.0.1", "--port",
+                                                str(api_port), *creds("api")), tmp / "api.log", env=api_env),
+        }
+        stop = threading.Event()
+        publisher = None
+        samples: dict[str, list[tuple[float, float]]] = {name: [] for name in services}
+        try:
+            services["router"].start().wait_tcp(port)
+            services["mapper"].start().wait_log("mapper ready", timeout_s=60)
+            url = f"http://127.0.0.1:{api_port}"
+            services["api"].start().wait_http_ok(f"{url}/readyz", timeout_s=60)
+            publisher = subprocess.Popen(
+                [sys.executable, __file__, "--publish", endpoint, "--robots", str(args.robots),
+                 "--rate", str(args.rate), "--duration", str(args.duration),
+                 *([] if layout is None else ["--secrets", str(layout.root)])],
+                stdout=subprocess.PIPE, text=True)
+            reader = ApiReader(url, stop)
+            reader.start()
+            t0 = time.monotonic()
+            while publisher.poll() is None:
+                now = time.monotonic() - t0
+                for name, child in services.items():
+                    samples[name].append((now, rss_mb(child.proc.pid)))
+                time.sleep(RSS_PERIOD_S)
+            result = json.loads(publisher.stdout.read().strip().splitlines()[-1])
+            stop.set()
+            reader.join(timeout=15)
+            with zenoh.open(client_config(endpoint, credentials_file=None if layout is None else
+                                          str(layout.credential_file("api")))) as session:
+                stats = None
+                for reply in session.get(keys.Q_STATS, timeout=10.0):
+                    stats = json.loads(reply.ok.payload.to_bytes())
+        finally:
+            stop.set()
+            if publisher is not None and publisher.poll() is None:
+                publisher.kill()
+            for child in reversed(list(services.values())):
+                child.stop(timeout_s=15.0)
 
     last_seq = {r["robot_id"]: r["last_seq"].get(RUN_ID, -1) for r in (stats or {}).get("robots", [])}
     sent = result["sent"]

@@ -26,28 +26,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import logging
     import os
-    import signal
-    import threading
 
     import zenoh
 
     from services.logging_setup import configure_from_args
     from services.process_metrics import MetricsEndpoint
+    from services.signals import stop_on_signals, wait_for_stop
     from services.security import CredentialsError
     from services.zenoh_config import CONFIG_ENV, DEFAULT_ENDPOINT, config_from_args, init_zenoh_log
 
     configure_from_args("router", args)
     log = logging.getLogger("rollmap.router")
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop = stop_on_signals()
     init_zenoh_log("warn")
     try:
         with MetricsEndpoint(args, "router") as process, zenoh.open(config_from_args(args, "router")) as session:
             log.info("router ready, zid %s, listening on %s%s", session.zid(), args.listen or "default",
                      "" if process is None else f", metrics on port {args.metrics_port}")
             if process is None:
-                stop.wait()
+                wait_for_stop(stop)
             else:
                 metrics = RouterMetrics(session)
                 while not stop.wait(1.0):

@@ -51,7 +51,6 @@ import gc
 import logging
 import math
 import re
-import signal
 import sqlite3
 import threading
 import time
@@ -522,11 +521,10 @@ def run_mapper(settings: MapperSettings, config: zenoh.Config) -> int:
     """Run until SIGINT/SIGTERM (also while it still waits for the router: 0 then); closes the session
     and the database cleanly. Returns 2 at once when the database cannot be the map (not SQLite,
     another program's or kind's file, a corrupt one, another resolution) or the settings are impossible."""
+    from services.signals import stop_on_signals, wait_for_stop
     from services.zenoh_config import OpenInterrupted, init_zenoh_log, open_session
 
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop = stop_on_signals()
     init_zenoh_log("error")
     try:
         session = open_session(config, stop)
@@ -541,7 +539,7 @@ def run_mapper(settings: MapperSettings, config: zenoh.Config) -> int:
             return 2
         service.start()
         try:
-            stop.wait()
+            wait_for_stop(stop)
         finally:
             log.info("mapper stopping")
             service.close()

@@ -25,10 +25,10 @@ import pytest
 from rollmap.supervisor import Child, free_tcp_port, rollmap_command, stop_together, tcp_port_in_use, wait_until
 
 
-def _pids_with(text: str, *more: str) -> list[int]:
-    """Pids of the processes (other than this one) whose command line contains ``text`` and every one
-    of ``more`` (the fleet's router port keeps another fleet's robots of the same id out)."""
-    pids = []
+def _processes_with(text: str, *more: str) -> dict[int, str]:
+    """Command lines by pid of the processes (other than this one) whose command line contains ``text``
+    and every one of ``more`` (the fleet's router port keeps another fleet's robots of the same id out)."""
+    found = {}
     for entry in os.listdir("/proc"):
         if not entry.isdigit() or int(entry) == os.getpid():
             continue
@@ -38,14 +38,20 @@ def _pids_with(text: str, *more: str) -> list[int]:
         except OSError:
             continue
         if text in cmdline and all(m in cmdline for m in more):
-            pids.append(int(entry))
-    return pids
+            found[int(entry)] = cmdline
+    return found
 
 
-def _wait_gone(text: str, timeout_s: float) -> list[int]:
-    """Wait until no process with ``text`` in its command line is left; those still left after ``timeout_s``."""
+def _pids_with(text: str, *more: str) -> list[int]:
+    """Pids of `_processes_with`."""
+    return list(_processes_with(text, *more))
+
+
+def _wait_gone(text: str, timeout_s: float) -> dict[int, str]:
+    """Wait until no process with ``text`` in its command line is left; the command lines by pid of
+    those still left after ``timeout_s``, so a failure names which child stayed."""
     wait_until(lambda: not _pids_with(text), timeout_s=timeout_s)
-    return _pids_with(text)
+    return _processes_with(text)
 
 
 def _kill_left(text: str) -> None:
@@ -130,6 +136,50 @@ def test_stop_together_shares_one_deadline_per_step_and_marks_the_killed(tmp_pat
     assert exits == {c.name: -signal.SIGKILL for c in deaf}
     assert 2.9 < took < 5.0, took  # 1.5 s after SIGINT, 1.5 s after SIGTERM, for all together
     assert all(c.killed for c in deaf)
+
+
+def _signal_a_native_thread(pid: int, sig: int) -> None:
+    """Send ``sig`` to one thread of ``pid`` other than its main one (``tgkill``), as the kernel may
+    deliver any process-directed signal, the SIGTERM of ``PR_SET_PDEATHSIG`` included, to any
+    thread that does not block it: a Zenoh process has many native ones."""
+    import ctypes
+
+    others = sorted(int(tid) for tid in os.listdir(f"/proc/{pid}/task") if int(tid) != pid)
+    assert others, f"process {pid} has no thread but its main one"
+    libc = ctypes.CDLL(None, use_errno=True)
+    assert libc.syscall(SYS_TGKILL, pid, others[-1], sig) == 0, os.strerror(ctypes.get_errno())
+
+
+SYS_TGKILL = 234
+"""``tgkill``'s syscall number on x86-64 (asm/unistd_64.h), which ``os`` does not wrap."""
+
+
+@pytest.mark.skipif(os.uname().machine != "x86_64", reason="SYS_TGKILL is x86-64's syscall number")
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_signal_taken_by_a_native_thread_still_stops_the_router_and_the_mapper(tmp_path, sig):
+    """CPython runs signal handlers in the main thread only, and a main thread blocked in an
+    ``Event.wait()`` without a timeout is not woken by a signal another thread took: the mapper of a
+    SIGKILLed ``rollmap up`` once stayed forever. Both must log their stop and exit 0 within a few
+    polls."""
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    router = Child("router", rollmap_command("router", "--listen", endpoint), tmp_path / "router.log").start()
+    mapper = Child("mapper", rollmap_command("mapper", "--connect", endpoint, "--db", str(tmp_path / "map.sqlite")),
+                   tmp_path / "mapper.log")
+    try:
+        router.wait_log("router ready", timeout_s=30)
+        mapper.start().wait_log("mapper ready", timeout_s=30)
+        took = {}
+        for child, stopping in ((mapper, "mapper stopping"), (router, "router stopping")):
+            sent = time.monotonic()
+            _signal_a_native_thread(child.proc.pid, sig)
+            wait_until(lambda: child.proc.poll() is not None, timeout_s=10)
+            took[child.name] = time.monotonic() - sent
+            assert child.proc.poll() == 0, (child.name, took, child.log_tail())
+            assert stopping in child.log_tail(), child.log_tail()
+    finally:
+        stop_together([mapper, router], timeout_s=5)
+    assert max(took.values()) < 5.0, took
+    assert not mapper.killed and not router.killed
 
 
 def _start_up(tmp_path, robots: int) -> tuple[Child, int, str]:

@@ -4,13 +4,31 @@
 - ``service_children``: the supervised child processes of one test, stopped in reverse order when
   it ends, with their logs printed when the test failed.
 - ``parse_error``: the message with which the ``rollmap`` argument parser refuses a command line.
+- Every test leaves the root logger as it found it (`_root_logger_restored`).
 """
 
 from __future__ import annotations
 
+import logging
+
 import pytest
 
 from rollmap.supervisor import Child, free_tcp_port
+
+
+@pytest.fixture(autouse=True)
+def _root_logger_restored():
+    """Removes the rollmap log handlers a test added and restores the root level. A ``rollmap`` command
+    run in-process routes the root logger to the test's ``sys.stderr``, which pytest closes when the
+    test ends. Every later log line, httpx's included, then printed a ``--- Logging error ---``
+    traceback into the CI log."""
+    root = logging.getLogger()
+    before, level = set(root.handlers), root.level
+    yield
+    for handler in list(root.handlers):
+        if getattr(handler, "_rollmap", False) and handler not in before:
+            root.removeHandler(handler)
+    root.setLevel(level)
 
 
 @pytest.fixture

@@ -11,7 +11,9 @@ logged at DEBUG only) although it was sent reliable with ``BLOCK``: the fuzz tes
 
 ``--listen`` / ``--connect`` (repeatable, comma-separated allowed) override the endpoints; a JSON5
 file given by ``--zenoh-config`` or the ``ROLLMAP_ZENOH_CONFIG`` environment variable replaces the
-whole config (e.g. ``tcp/0.0.0.0:7447`` in a container).
+whole config (e.g. ``tcp/0.0.0.0:7447`` in a container). A file Zenoh cannot read or parse is a
+`ZenohConfigError` (a ValueError) naming the option, the file and Zenoh's reason on one line, which
+every command reports as its exit 2, instead of a traceback ending in Zenoh's multi-line parser text.
 
 Security (see ``services.security``) is added on top of either: a router given a users file
 (``--zenoh-users`` or ``ROLLMAP_ZENOH_USERS``) accepts only the listed user/password pairs and
@@ -84,6 +86,17 @@ def _base(mode: str) -> zenoh.Config:
     return config
 
 
+def _insert_endpoints(config: zenoh.Config, kind: str, endpoints: list[str]) -> None:
+    """``kind`` (listen or connect) ``endpoints`` into ``config``; one Zenoh cannot parse (``tcp:host``
+    for ``tcp/host:port``) is a `ZenohConfigError` naming ``--listen`` or ``--connect``, not a traceback."""
+    import zenoh
+
+    try:
+        config.insert_json5(f"{kind}/endpoints", json.dumps(endpoints))
+    except zenoh.ZError as exc:
+        raise ZenohConfigError(f"--{kind} {','.join(endpoints)}: {zenoh_error_text(exc, in_file=False)}") from exc
+
+
 def router_config(
     listen: str | Iterable[str] | None = None, *, config_file: str | None = None, users_file: str | None = None
 ) -> zenoh.Config:
@@ -91,7 +104,7 @@ def router_config(
     config = _from_file(config_file)
     if config is None:
         config = _base("router")
-        config.insert_json5("listen/endpoints", json.dumps(_endpoints(listen)))
+        _insert_endpoints(config, "listen", _endpoints(listen))
     users_path = users_file or os.environ.get(USERS_ENV) or None
     if users_path:
         secure_router(config, users_path)
@@ -106,7 +119,7 @@ def client_config(
     config = _from_file(config_file)
     if config is None:
         config = _base("client")
-        config.insert_json5("connect/endpoints", json.dumps(_endpoints(connect)))
+        _insert_endpoints(config, "connect", _endpoints(connect))
         config.insert_json5("connect/timeout_ms", "-1" if wait_for_router else "0")
     credentials_path = credentials_file or os.environ.get(CREDENTIALS_ENV) or None
     if credentials_path:
@@ -131,11 +144,55 @@ def authenticate(config: zenoh.Config, credentials_file: str) -> None:
     config.insert_json5("transport/auth/usrpwd", json.dumps({"user": cred.user, "password": cred.password}))
 
 
+class ZenohConfigError(ValueError):
+    """A Zenoh config file that cannot be used; the one-line message names the option, the file and why."""
+
+
 def _from_file(config_file: str | None) -> zenoh.Config | None:
     import zenoh
 
     path = config_file or os.environ.get(CONFIG_ENV) or None
-    return zenoh.Config.from_file(path) if path else None
+    if not path:
+        return None
+    try:
+        return zenoh.Config.from_file(path)
+    except zenoh.ZError as exc:  # missing, unreadable, not JSON5, or keys and values Zenoh does not take
+        raise ZenohConfigError(f"{config_file_source(config_file)}: {zenoh_error_text(exc)}") from exc
+
+
+def config_file_source(config_file: str | None) -> str | None:
+    """How the config file in use was given, for an error line: ``--zenoh-config PATH``, else
+    ``$ROLLMAP_ZENOH_CONFIG PATH``; None when the config is built from the endpoints."""
+    if config_file:
+        return f"--zenoh-config {config_file}"
+    path = os.environ.get(CONFIG_ENV)
+    return f"${CONFIG_ENV} {path}" if path else None
+
+
+_RUST_SOURCE = re.compile(r" at \S+\.rs:\d+\.?")
+_JSON5_POSITION = re.compile(r"-->\s*(\d+):(\d+)")
+_JSON5_EXPECTED = re.compile(r"^\s*= (.+)$", re.MULTILINE)
+_SERDE_MESSAGE = re.compile(r'Message \{ msg: "(.*)", location: '
+                            r'(?:Some\(Location \{ line: (\d+), column: (\d+) \}\)|None) \}', re.DOTALL)
+
+
+def zenoh_error_text(exc: Exception, *, in_file: bool = True) -> str:
+    """A `zenoh.ZError` as one line for an error message. Zenoh's text ends in the Rust source file
+    and line that raised it (``at /root/.cargo/.../lib.rs:1484.``, meaningless to an operator), a
+    JSON5 syntax error is a multi-line excerpt with a caret under the column, and a key or value the
+    config does not take is a Rust debug dump (``JSON error: Message { msg: "...", location: ... }``):
+    each is reduced to its reason and, ``in_file`` (a config file, not a value rollmap inserted),
+    the line and column where Zenoh found it."""
+    text = _RUST_SOURCE.sub("", str(exc))
+    position, expected = _JSON5_POSITION.search(text), _JSON5_EXPECTED.findall(text)
+    if position and expected:
+        return f"not valid JSON5: line {position[1]}, column {position[2]}: {expected[-1].strip()}"
+    if serde := _SERDE_MESSAGE.search(text):
+        if not in_file:
+            return serde[1]
+        where = f"line {serde[2]}, column {serde[3]}: " if serde[2] else ""
+        return f"not a Zenoh config: {where}{serde[1]}"
+    return " ".join(text.split())
 
 
 def add_zenoh_args(parser: argparse.ArgumentParser, role: str) -> None:

@@ -35,6 +35,7 @@ def run(args: argparse.Namespace) -> int:
     from services.api.settings import ApiSettings
     from services.logging_setup import configure_from_args
     from services.security import CredentialsError
+    from services.zenoh_config import ZenohConfigError
 
     configure_from_args("api", args)
     overrides = {
@@ -46,8 +47,8 @@ def run(args: argparse.Namespace) -> int:
     }
     settings = ApiSettings(**{k: v for k, v in overrides.items() if v is not None})
     try:  # not in the app's lifespan, where uvicorn makes a bad file a traceback
-        app = create_app(settings)  # reads the Zenoh credentials and the API token files
-    except CredentialsError as exc:
+        app = create_app(settings)  # reads the Zenoh config, the Zenoh credentials and the API token files
+    except (CredentialsError, ZenohConfigError) as exc:
         print(f"rollmap api: {exc}", file=sys.stderr)
         return 2
     uvicorn.run(app, host=args.host, port=args.port, log_config=None, access_log=False, timeout_graceful_shutdown=5)

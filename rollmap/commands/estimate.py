@@ -70,15 +70,17 @@ def json_text(document: dict) -> str:
         raise ValueError(f"--json: the result holds a number JSON cannot carry ({exc})") from exc
 
 
-def load_classifier(path: Path, method: str):
+def load_classifier(path: str | Path, method: str, *, smooth: bool = True):
     """The classifier of ``method`` over the library at ``path``, built before any log is estimated; a
-    library whose numbers the classifier cannot use (a std of 1e200) raises ``LibraryError`` naming the file."""
+    library whose numbers the classifier cannot use (a std of 1e200) raises ``LibraryError`` naming the file.
+    `rollmap robot` builds its classifier here too, and `rollmap up` checks its robots' library here,
+    so that a library is refused with one message wherever it is given."""
     from services.estimator.classify import TerrainClassifier
     from services.estimator.library import LibraryError, load_library
 
     library = load_library(path)
     try:
-        return TerrainClassifier(library, method=method)
+        return TerrainClassifier(library, method=method, smooth=smooth)
     except ValueError as exc:
         raise LibraryError(f"{path}: {exc}") from exc
 

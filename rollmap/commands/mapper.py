@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
             max_batch=args.max_batch,
         )
         config = config_from_args(args, "client")
-    except ValueError as exc:  # the settings, or an unusable --zenoh-credentials file (a CredentialsError)
+    except ValueError as exc:  # the settings, or an unusable --zenoh-config or --zenoh-credentials file
         print(f"rollmap mapper: {exc}", file=sys.stderr)
         return 2
     return run_mapper(settings, config)

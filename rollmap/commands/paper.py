@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from pathlib import Path
 
 
@@ -41,10 +42,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         profile = load_profile(args.profile)
     except ProfileError as exc:
-        print(f"rollmap paper: {exc}")
+        print(f"rollmap paper: {exc}", file=sys.stderr)
         return 2
     if profile.twin is None:
-        print(f"rollmap paper: profile {profile.name!r} has no [twin] section to simulate")
+        print(f"rollmap paper: profile {profile.name!r} has no [twin] section to simulate", file=sys.stderr)
         return 2
     plan = pe.PaperPlan.quick() if args.quick else pe.PaperPlan()
     try:

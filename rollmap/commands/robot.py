@@ -7,6 +7,9 @@ import argparse
 
 from rollmap.argtypes import non_negative_float, positive_float
 
+DEFAULT_CLASSIFIER = "rich"
+"""``--classifier`` when not given: what `rollmap up`'s robots classify with, so `up` checks its library with it."""
+
 
 def _triple(text: str) -> tuple[float, float, float]:
     parts = text.split(",")
@@ -75,7 +78,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--library", default=None,
                    help="terrain library TOML (default: the shipped fleet library "
                    "services/estimator/libraries/twin_fleet.toml, calibrated on 2.5 s windows)")
-    p.add_argument("--classifier", choices=["rich", "paper", "none"], default="rich",
+    p.add_argument("--classifier", choices=["rich", "paper", "none"], default=DEFAULT_CLASSIFIER,
                    help="classification method; none publishes every window as 'unknown'")
     p.add_argument("--smooth", action="store_true",
                    help="smooth labels along the path (HMM forward filter; lags at terrain boundaries)")
@@ -169,10 +172,9 @@ def prepare(args: argparse.Namespace, stop):
     ``stop`` (a threading.Event) ends a live source."""
     import datetime as dt
 
+    from rollmap.commands.estimate import load_classifier
     from services.estimator.calibration import classifier_window_config
-    from services.estimator.classify import TerrainClassifier
     from services.estimator.fleet_library import FLEET_LIBRARY
-    from services.estimator.library import load_library
     from services.estimator.profile import load_profile
     from services.estimator.service import MAPPING_WINDOW_S, RobotConfig, RobotRun
 
@@ -184,8 +186,7 @@ def prepare(args: argparse.Namespace, stop):
                          pose_rate_hz=args.pose_rate)
     classifier = None
     if args.classifier != "none":
-        library = load_library(args.library or FLEET_LIBRARY)
-        classifier = TerrainClassifier(library, method=args.classifier, smooth=args.smooth)
+        classifier = load_classifier(args.library or FLEET_LIBRARY, args.classifier, smooth=args.smooth)
     windows = classifier_window_config(args.window_s or MAPPING_WINDOW_S)
     return RobotRun(profile, config, classifier, window_config=windows), _limited(chunks, args.duration), start, mission
 
@@ -212,6 +213,7 @@ def run(args: argparse.Namespace) -> int:
     import logging
     import signal
     import sqlite3
+    import sys
     import threading
     from pathlib import Path
 
@@ -225,20 +227,21 @@ def run(args: argparse.Namespace) -> int:
     log = logging.getLogger("rollmap.robot")
     stop, abort = threading.Event(), threading.Event()
     try:
+        config = config_from_args(args, "client")  # an unusable --zenoh-config or --zenoh-credentials file
         robot_run, chunks, start, mission = prepare(args, stop)
     except (ValueError, OSError) as exc:
-        print(f"rollmap robot: {exc}")
+        print(f"rollmap robot: {exc}", file=sys.stderr)
         return 2
     outbox_path = Path(args.outbox or Path("rollmap-data") / "outbox" / f"{args.robot_id}.sqlite")
     try:
         outbox = Outbox(outbox_path)
     except (OSError, sqlite3.Error) as exc:
-        print(f"rollmap robot: outbox {outbox_path}: {exc}")
+        print(f"rollmap robot: outbox {outbox_path}: {exc}", file=sys.stderr)
         return 2
     reused = _reused_run(outbox, robot_run.config.run_id) if args.source != "replay" else None
     if reused:
         outbox.close()
-        print(f"rollmap robot: {reused}")
+        print(f"rollmap robot: {reused}", file=sys.stderr)
         return 2
 
     def on_signal(*_) -> None:  # the first stops the run, a second one stops waiting for acks
@@ -249,7 +252,7 @@ def run(args: argparse.Namespace) -> int:
     run_id = robot_run.config.run_id
     try:
         with log_context(robot_id=args.robot_id, run_id=run_id), MetricsEndpoint(args, "robot") as process, \
-                open_session(config_from_args(args, "client"), stop) as session:
+                open_session(config, stop) as session:
             log.info("robot %s run %s starting at map pose %s: %s (outbox %s%s)", args.robot_id, run_id,
                      start, mission, outbox_path, "" if process is None else f", metrics on port {args.metrics_port}")
             time_scale = 0.0 if args.source == "live" else args.time_scale  # a live stream paces itself
@@ -260,7 +263,7 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, OSError) as exc:
         # a bad log or an outbox it cannot write (`OutboxError`, naming the file; both already reported on
         # the status key), or the metrics port
-        print(f"rollmap robot: {exc}")
+        print(f"rollmap robot: {exc}", file=sys.stderr)
         return 2
     finally:
         outbox.close()

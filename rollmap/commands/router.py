@@ -25,22 +25,27 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import logging
-    import os
+    import sys
 
     import zenoh
 
     from services.logging_setup import configure_from_args
     from services.process_metrics import MetricsEndpoint
     from services.signals import stop_on_signals, wait_for_stop
-    from services.security import CredentialsError
-    from services.zenoh_config import CONFIG_ENV, DEFAULT_ENDPOINT, config_from_args, init_zenoh_log
+    from services.zenoh_config import DEFAULT_ENDPOINT, config_file_source, config_from_args, init_zenoh_log, \
+        zenoh_error_text
 
     configure_from_args("router", args)
     log = logging.getLogger("rollmap.router")
+    try:
+        config = config_from_args(args, "router")
+    except ValueError as exc:  # an unusable --zenoh-config or --zenoh-users file (ZenohConfigError, CredentialsError)
+        print(f"rollmap router: {exc}", file=sys.stderr)
+        return 2
     stop = stop_on_signals()
     init_zenoh_log("warn")
     try:
-        with MetricsEndpoint(args, "router") as process, zenoh.open(config_from_args(args, "router")) as session:
+        with MetricsEndpoint(args, "router") as process, zenoh.open(config) as session:
             log.info("router ready, zid %s, listening on %s%s", session.zid(), args.listen or "default",
                      "" if process is None else f", metrics on port {args.metrics_port}")
             if process is None:
@@ -50,14 +55,12 @@ def run(args: argparse.Namespace) -> int:
                 while not stop.wait(1.0):
                     metrics.update()
             log.info("router stopping")
-    except (OSError, CredentialsError) as exc:  # a metrics port it cannot bind, an unusable --zenoh-users file
-        print(f"rollmap router: {exc}")
+    except OSError as exc:  # a metrics port it cannot bind
+        print(f"rollmap router: {exc}", file=sys.stderr)
         return 2
-    except zenoh.ZError as exc:  # an endpoint it cannot listen on (bad port, address in use), a bad config
-        config_file = args.zenoh_config or os.environ.get(CONFIG_ENV)
-        listen = ", ".join(args.listen or [DEFAULT_ENDPOINT])
-        where = f"Zenoh config {config_file}" if config_file else f"--listen {listen}"
-        print(f"rollmap router: cannot start ({where}): {exc}")
+    except zenoh.ZError as exc:  # an endpoint it cannot listen on (bad port, address in use), its own or the file's
+        where = config_file_source(args.zenoh_config) or f"--listen {', '.join(args.listen or [DEFAULT_ENDPOINT])}"
+        print(f"rollmap router: cannot start ({where}): {zenoh_error_text(exc)}", file=sys.stderr)
         return 2
     return 0
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import sys
 from pathlib import Path
 
 from rollmap.argtypes import finite_float, non_negative_int, nonzero_float, positive_float
@@ -69,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
                     start_pose=tuple(args.start), freewheel=args.freewheel)
         twin.check_step(twin.total_samples)
     except (ProfileError, TwinFileError, ValueError) as exc:
-        print(f"rollmap sim: {exc}")
+        print(f"rollmap sim: {exc}", file=sys.stderr)
         return 2
 
     try:
@@ -101,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         return output_error("sim", args.out, exc)
     except ValueError as exc:  # the plant left the finite numbers (Twin.step)
-        print(f"rollmap sim: {exc}")
+        print(f"rollmap sim: {exc}", file=sys.stderr)
         return 2
     finally:
         shutil.rmtree(staging, ignore_errors=True)  # what an interrupted or failed run staged

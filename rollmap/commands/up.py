@@ -56,13 +56,16 @@ def fleet_plan(args) -> list[tuple[str, list[str]]]:
 
     The world (against the terrain catalogue the robots use) and the library are read here, before
     anything starts: a bad one raises ValueError naming the file and field, where it would
-    otherwise make every robot exit after the router, mapper and API are already up.
+    otherwise make every robot exit after the router, mapper and API are already up. The library is
+    built into the robots' classifier, as each robot builds it: a file that loads but holds numbers
+    the classifier cannot use (a std of 1e200) or features it does not know is refused here too.
     """
     from pathlib import Path
 
+    from rollmap.commands.estimate import load_classifier
+    from rollmap.commands.robot import DEFAULT_CLASSIFIER
     from rollmap.supervisor import rollmap_command
     from services.estimator.fleet_missions import fleet_strips, world_bounds
-    from services.estimator.library import load_library
     from services.estimator.twin import load_terrains, load_world
     from services.security import SecretsLayout, robot_user
 
@@ -70,7 +73,7 @@ def fleet_plan(args) -> list[tuple[str, list[str]]]:
     world.compile(load_terrains())
     strips = fleet_strips(world_bounds(world), args.robots)
     if args.library is not None:
-        load_library(args.library)
+        load_classifier(args.library, DEFAULT_CLASSIFIER)
     endpoint = f"tcp/127.0.0.1:{args.router_port}"
     data = Path(args.data_dir)
     secrets = SecretsLayout(data / "secrets") if getattr(args, "secure", False) else None

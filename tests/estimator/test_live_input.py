@@ -614,10 +614,11 @@ def test_the_robot_exits_2_with_one_error_line_on_a_stream_it_cannot_use(profile
                                           "--drain-timeout", "1"),
                           input=stream, capture_output=True, timeout=120)
     assert done.returncode == 2, done.stderr.decode()[-2000:]
-    assert done.stdout.decode().splitlines() == [next(line for line in done.stdout.decode().splitlines()
-                                                      if line.startswith(expected))]
+    errors = [line for line in done.stderr.decode().splitlines() if line.startswith("rollmap robot: ")]
+    assert len(errors) == 1 and errors[0].startswith(expected), errors
+    assert not done.stdout
     if kind != "1kHz-csv":
-        assert "stream lost alignment" in done.stdout.decode()
+        assert "stream lost alignment" in errors[0]
 
 
 def test_breaks_are_logged_and_sent_as_statuses_for_the_first_ones_then_every_1000th(profile, gravel, caplog):

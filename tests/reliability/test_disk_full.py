@@ -88,6 +88,11 @@ def test_disk_full_stops_acks_keeps_stored_and_recovers(service_children, tmp_pa
     assert_same_map(stored_cells(db), reference_cells(seeded_drive("df", "df-run", count, 5)))
 
 
+def _robot_errors(done: subprocess.CompletedProcess) -> list[str]:
+    """The robot's own error lines: on stderr, among its log lines."""
+    return [line for line in done.stderr.splitlines() if line.startswith("rollmap robot: ")]
+
+
 def _robot_until_its_disk_is_full(endpoint: str, small_disk, outbox) -> tuple[subprocess.CompletedProcess,
                                                                                list[RobotStatus], set[bytes]]:
     """Leave 200 KB free on ``small_disk`` and run `rollmap robot` r1 (a 600 s sim, unpaced) on
@@ -129,7 +134,7 @@ def test_a_full_disk_under_the_robots_outbox_is_one_line_naming_it_and_an_error_
     done, statuses, _ = _robot_until_its_disk_is_full(endpoint, small_disk, outbox)
     assert done.returncode == 2, done.stderr[-3000:]
     assert "Traceback" not in done.stdout + done.stderr
-    assert done.stdout.splitlines() == [f"rollmap robot: outbox {outbox}: database or disk is full"]
+    assert _robot_errors(done) == [f"rollmap robot: outbox {outbox}: database or disk is full"]
     assert statuses[-1].state == "error" and statuses[-1].detail == f"outbox {outbox}: database or disk is full"
     assert statuses[-1].observations_published >= 1  # it filled mid-run, not at the start
 
@@ -152,7 +157,7 @@ def test_a_robot_with_a_backlog_on_a_nearly_full_disk_starts_resends_it_and_repo
     db.close()
     done, statuses, backlog = _robot_until_its_disk_is_full(endpoint, small_disk, outbox)
     assert done.returncode == 2, done.stderr[-3000:]
-    assert done.stdout.splitlines() == [f"rollmap robot: outbox {outbox}: database or disk is full"]
+    assert _robot_errors(done) == [f"rollmap robot: outbox {outbox}: database or disk is full"]
     assert statuses[0].state == "starting"
     assert statuses[-1].state == "error" and statuses[-1].detail == f"outbox {outbox}: database or disk is full"
     assert len(backlog) >= 500  # at least the first tick's RESEND_BATCH of the backlog went out again

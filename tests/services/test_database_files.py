@@ -171,5 +171,5 @@ def test_a_new_sim_run_refuses_a_run_id_its_outbox_holds(tmp_path: Path, capsys)
     argv = ["robot", "--id", "r1", "--run-id", "field-day", "--source", "sim", "--duration", "5",
             "--outbox", str(tmp_path / "r1.sqlite"), "--connect", "tcp/127.0.0.1:9"]
     assert main(argv) == 2
-    out = capsys.readouterr().out
+    out = capsys.readouterr().err
     assert "run id 'field-day' already has observations" in out and "acknowledged up to seq 22" in out

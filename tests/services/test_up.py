@@ -170,30 +170,11 @@ def test_up_stops_with_an_error_when_its_router_does_not_start(tmp_path):
     done = _up(tmp_path, "--robots", "1", env={**os.environ, "ROLLMAP_ZENOH_CONFIG": str(bad_config)})
     assert done.returncode == 1, done.stdout + done.stderr
     out = done.stdout + done.stderr
-    assert "router exited with code 2" in out and f"rollmap router: cannot start (Zenoh config {bad_config})" in out
+    assert "router exited with code 2" in out
+    assert f"rollmap router: $ROLLMAP_ZENOH_CONFIG {bad_config}: not valid JSON5: line 1, column 11: " in out
     assert "stopped: exit codes {'router': 2}" in out  # the mapper, API and robots never started
     assert "the map is kept" not in out and "stopped before the mapper wrote a map" in out
     assert not (tmp_path / "data" / "map.sqlite").exists()
-
-
-def test_up_exits_nonzero_when_every_robot_fails_on_its_configuration(tmp_path):
-    import tomllib
-
-    import tomli_w
-
-    from services.estimator.fleet_library import FLEET_LIBRARY
-
-    doc = tomllib.loads(FLEET_LIBRARY.read_text())  # loads, but no classifier can use its features
-    doc["feature_names"] = [f"feature_{k}" for k in range(len(doc["feature_names"]))]
-    library = tmp_path / "renamed.toml"
-    library.write_text(tomli_w.dumps(doc))
-    started = time.monotonic()
-    done = _up(tmp_path, "--robots", "2", "--duration", "120", "--library", str(library))
-    assert done.returncode == 2, done.stdout + done.stderr
-    assert time.monotonic() - started < 60  # it did not idle for the whole --duration
-    out = done.stdout + done.stderr
-    assert "every robot exited on its configuration (exit code 2)" in out
-    assert "'r1': 2, 'r2': 2" in out and "do not match this classifier's" in out
 
 
 def test_evaluate_names_a_bad_world_or_a_missing_api_without_a_traceback(tmp_path, capsys):

@@ -216,7 +216,7 @@ def test_cli_sim_csv_freewheel_and_bad_input(tmp_path, capsys):
     assert np.all(GroundTruth.load(out / "truth.npz").rolling_torque_nm == 0.0)
     assert len(log) > 50000
     assert main(["sim", "--straight", "0.1", "--world", "lava", "--out", str(tmp_path / "x")]) == 2
-    assert "neither a world file nor a terrain name" in capsys.readouterr().out
+    assert "neither a world file nor a terrain name" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
 
 
@@ -249,7 +249,7 @@ def test_cli_sim_refuses_a_mission_beyond_the_sample_bound_before_simulating(tmp
     mission = _write(tmp_path, "huge.toml", 'settle_s = 1e12\n[[segment]]\nkind = "pause"\nduration_s = 1e12\n')
     for argv in (["--mission", str(mission)], ["--straight", "0.3", "--distance", "100000"]):
         assert main(["sim", *argv, "--out", str(tmp_path / "x")]) == 2
-        out = capsys.readouterr().out.strip().splitlines()
+        out = capsys.readouterr().err.strip().splitlines()
         assert len(out) == 1 and out[0].startswith("rollmap sim: the mission lasts ")
         assert f"at most {MAX_STEP_SAMPLES} samples (2000 s)" in out[0]
         assert not (tmp_path / "x").exists()
@@ -272,6 +272,6 @@ def test_cli_sim_refuses_a_plant_that_leaves_the_finite_numbers(tmp_path, capsys
     code = main(["sim", "--straight", "0.3", "--distance", "0.5", "--world", "polished_cement",
                  "--terrains", str(terrains), "--out", str(tmp_path / "x")])
     assert code == 2
-    out = capsys.readouterr().out.strip().splitlines()
+    out = capsys.readouterr().err.strip().splitlines()
     assert len(out) == 1 and out[0].startswith("rollmap sim: the twin's plant left the finite numbers at t = ")
     assert not any((tmp_path / "x" / name).exists() for name in ("log.csv", "truth.npz", "run.json"))

@@ -1,33 +1,56 @@
-"""Stopping a service on SIGINT or SIGTERM so that no signal is lost.
+"""Turning SIGINT and SIGTERM into a process's stop events without the two ways CPython loses them.
 
-CPython runs a Python signal handler in the main thread only. The C handler that notes the signal
-wakes a main thread blocked in ``threading.Event.wait()`` only when the kernel delivered the signal
-to that thread, and the kernel may give a process-directed signal to any thread that does not block
-it. Every Zenoh process has many native threads, and one of them sometimes takes the signal; the
-SIGTERM of ``PR_SET_PDEATHSIG``, sent when ``rollmap up`` dies, is one such signal. A main thread in
-a wait without a timeout then sleeps forever, and the handler that would set its event never runs.
-This happened to a mapper after ``rollmap up`` was SIGKILLed. Waiting in short slices lets the main
-thread run the handler within one slice.
+1. CPython runs a Python signal handler in the main thread only, when that thread next executes
+   bytecode. The kernel may hand a process-directed signal to any thread that does not block it,
+   and every Zenoh process has many native threads. A main thread blocked in ``Event.wait()``
+   without a timeout is then never woken to run the handler: the mapper of a SIGKILLed
+   ``rollmap up`` (its SIGTERM comes from ``PR_SET_PDEATHSIG``) stayed forever.
+2. A handler that calls ``Event.set()`` can run inside ``Event.wait()`` on the same event, at a
+   bytecode boundary where the main thread holds the event's lock, and then waits for that lock
+   forever. A robot of ``rollmap up``, which waits on its stop event between chunks, ignored SIGINT
+   and SIGTERM this way until it was SIGKILLed.
+
+So the Python-level handler does nothing. The C-level handler writes each signal's number into a
+wakeup pipe (``signal.set_wakeup_fd``) at once, from whichever thread took the signal, and a watcher
+thread reads the pipe and calls the process's handler, which sets events as any other thread would.
 """
 
 from __future__ import annotations
 
+import os
 import signal
 import threading
+from collections.abc import Callable, Iterable
 
-SIGNAL_POLL_S = 0.2
-"""Longest a service's main thread sleeps before it runs a signal handler that another thread's signal left pending."""
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
-def stop_on_signals() -> threading.Event:
-    """An event that SIGINT and SIGTERM set; call from the main thread, which installs the handlers."""
+def on_signals(handle: Callable[[int], None], signals: Iterable[int] = STOP_SIGNALS) -> None:
+    """Call ``handle(signal number)`` from a watcher thread for each of ``signals`` that arrives.
+    Called once per process, from its main thread (the only one that may install handlers)."""
+    wanted = set(signals)
+    read_fd, write_fd = os.pipe()
+    os.set_blocking(write_fd, False)  # set_wakeup_fd needs it: a full pipe drops a byte, never blocks a handler
+    for sig in wanted:
+        signal.signal(sig, _taken_by_the_watcher)
+    signal.set_wakeup_fd(write_fd, warn_on_full_buffer=False)
+
+    def watch() -> None:
+        while True:
+            for signum in os.read(read_fd, 64):
+                if signum in wanted:
+                    handle(signum)
+
+    threading.Thread(target=watch, name="signal-watcher", daemon=True).start()
+
+
+def _taken_by_the_watcher(signum: int, frame: object) -> None:
+    """The Python-level handler, which has nothing to do: one must be installed for the C-level
+    handler to write to the wakeup pipe (and for the signal not to end the process)."""
+
+
+def stop_on_signals(signals: Iterable[int] = STOP_SIGNALS) -> threading.Event:
+    """An event that ``signals`` (SIGINT and SIGTERM) set, through `on_signals`."""
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    on_signals(lambda _: stop.set(), signals)
     return stop
-
-
-def wait_for_stop(stop: threading.Event) -> None:
-    """Block the main thread until ``stop`` is set, waking every `SIGNAL_POLL_S` to run pending signal handlers."""
-    while not stop.wait(SIGNAL_POLL_S):
-        pass

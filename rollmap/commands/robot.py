@@ -211,7 +211,6 @@ def _reused_run(outbox, run_id: str) -> str | None:
 
 def run(args: argparse.Namespace) -> int:
     import logging
-    import signal
     import sqlite3
     import sys
     import threading
@@ -221,6 +220,7 @@ def run(args: argparse.Namespace) -> int:
     from services.estimator.service import serve
     from services.logging_setup import configure_from_args, log_context
     from services.process_metrics import MetricsEndpoint
+    from services.signals import on_signals
     from services.zenoh_config import OpenInterrupted, config_from_args, open_session
 
     configure_from_args("robot", args)
@@ -244,11 +244,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"rollmap robot: {reused}", file=sys.stderr)
         return 2
 
-    def on_signal(*_) -> None:  # the first stops the run, a second one stops waiting for acks
-        (abort if stop.is_set() else stop).set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    # the first stops the run, a second one stops waiting for acks
+    on_signals(lambda _: (abort if stop.is_set() else stop).set())
     run_id = robot_run.config.run_id
     try:
         with log_context(robot_id=args.robot_id, run_id=run_id), MetricsEndpoint(args, "robot") as process, \

@@ -31,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
 
     from services.logging_setup import configure_from_args
     from services.process_metrics import MetricsEndpoint
-    from services.signals import stop_on_signals, wait_for_stop
+    from services.signals import stop_on_signals
     from services.zenoh_config import DEFAULT_ENDPOINT, config_file_source, config_from_args, init_zenoh_log, \
         zenoh_error_text
 
@@ -49,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
             log.info("router ready, zid %s, listening on %s%s", session.zid(), args.listen or "default",
                      "" if process is None else f", metrics on port {args.metrics_port}")
             if process is None:
-                wait_for_stop(stop)
+                stop.wait()
             else:
                 metrics = RouterMetrics(session)
                 while not stop.wait(1.0):

@@ -145,12 +145,12 @@ def run(args: argparse.Namespace) -> int:
     import logging
     import signal
     import sys
-    import threading
     import time
     from pathlib import Path
 
     from rollmap.supervisor import Child, ChildFailed, stop_together, tcp_port_in_use
     from services.logging_setup import configure_from_args
+    from services.signals import stop_on_signals
 
     configure_from_args("up", args)
     try:
@@ -181,9 +181,7 @@ def run(args: argparse.Namespace) -> int:
     log = logging.getLogger("rollmap.up")
     data = Path(args.data_dir)
     logs = data / "logs"
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # SIGHUP: its terminal or ssh session closed
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals((signal.SIGINT, signal.SIGTERM, signal.SIGHUP))  # SIGHUP: its terminal or ssh closed
 
     children: dict[str, Child] = {}
     started = time.monotonic()

@@ -521,7 +521,7 @@ def run_mapper(settings: MapperSettings, config: zenoh.Config) -> int:
     """Run until SIGINT/SIGTERM (also while it still waits for the router: 0 then); closes the session
     and the database cleanly. Returns 2 at once when the database cannot be the map (not SQLite,
     another program's or kind's file, a corrupt one, another resolution) or the settings are impossible."""
-    from services.signals import stop_on_signals, wait_for_stop
+    from services.signals import stop_on_signals
     from services.zenoh_config import OpenInterrupted, init_zenoh_log, open_session
 
     stop = stop_on_signals()
@@ -539,7 +539,7 @@ def run_mapper(settings: MapperSettings, config: zenoh.Config) -> int:
             return 2
         service.start()
         try:
-            wait_for_stop(stop)
+            stop.wait()
         finally:
             log.info("mapper stopping")
             service.close()

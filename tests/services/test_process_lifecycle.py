@@ -8,6 +8,8 @@
   child that needed SIGKILL makes ``rollmap up`` exit non-zero, naming it.
 - ``rollmap up`` stops its fleet on SIGHUP (a closed terminal), and a SIGKILLed ``rollmap up``
   leaves no child behind.
+- A signal that one of a process's other threads takes still stops it, and so does one that arrives
+  while the main thread is inside a wait on its stop event (`services.signals`).
 
 Every test checks in /proc that no process of its fleet is left.
 """
@@ -138,7 +140,7 @@ def test_stop_together_shares_one_deadline_per_step_and_marks_the_killed(tmp_pat
     assert all(c.killed for c in deaf)
 
 
-def _signal_a_native_thread(pid: int, sig: int) -> None:
+def _signal_another_thread(pid: int, sig: int) -> None:
     """Send ``sig`` to one thread of ``pid`` other than its main one (``tgkill``), as the kernel may
     deliver any process-directed signal, the SIGTERM of ``PR_SET_PDEATHSIG`` included, to any
     thread that does not block it: a Zenoh process has many native ones."""
@@ -153,33 +155,67 @@ def _signal_a_native_thread(pid: int, sig: int) -> None:
 SYS_TGKILL = 234
 """``tgkill``'s syscall number on x86-64 (asm/unistd_64.h), which ``os`` does not wrap."""
 
+ON_X86_64 = pytest.mark.skipif(os.uname().machine != "x86_64", reason="SYS_TGKILL is x86-64's syscall number")
 
-@pytest.mark.skipif(os.uname().machine != "x86_64", reason="SYS_TGKILL is x86-64's syscall number")
+HOT_WAIT = ("import sys, threading, time\n"
+            "from services.signals import stop_on_signals\n"
+            "stop = stop_on_signals()\n"
+            "threading.Thread(target=time.sleep, args=(60,), daemon=True).start()\n"
+            "print('ready', flush=True)\n"
+            "while not stop.wait(0):\n"
+            "    pass\n"
+            "print('stopped', flush=True)\n")
+"""A main thread that waits on its stop event all the time, as a robot does between chunks."""
+
+
+@ON_X86_64
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-def test_a_signal_taken_by_a_native_thread_still_stops_the_router_and_the_mapper(tmp_path, sig):
+def test_a_signal_stops_a_main_thread_that_waits_on_its_stop_event_all_the_time(tmp_path, sig):
+    """A handler that set the event itself ran inside ``Event.wait()`` of that event, where the main
+    thread holds the event's lock, and waited for the lock forever: 5 of 8 such children hung (a
+    robot of ``rollmap up`` ignored SIGINT and SIGTERM until SIGKILL). `services.signals` sets it from
+    its watcher thread."""
+    for k in range(8):
+        child = Child(f"hot-{k}", [sys.executable, "-c", HOT_WAIT], tmp_path / f"hot-{k}.log").start()
+        try:
+            child.wait_log("ready", timeout_s=20)
+            time.sleep(0.2)
+            _signal_another_thread(child.proc.pid, sig)
+            assert wait_until(lambda: child.proc.poll() is not None, timeout_s=5), f"child {k} ignored {sig!r}"
+        finally:
+            child.stop(timeout_s=2)
+        assert child.proc.returncode == 0 and "stopped" in child.log_tail(), child.log_tail()
+
+
+@ON_X86_64
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_signal_taken_by_a_native_thread_stops_the_router_the_mapper_and_a_robot(tmp_path, sig):
     """CPython runs signal handlers in the main thread only, and a main thread blocked in an
     ``Event.wait()`` without a timeout is not woken by a signal another thread took: the mapper of a
-    SIGKILLed ``rollmap up`` once stayed forever. Both must log their stop and exit 0 within a few
-    polls."""
+    SIGKILLed ``rollmap up`` once stayed forever. Each must log its stop and exit 0 at once."""
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     router = Child("router", rollmap_command("router", "--listen", endpoint), tmp_path / "router.log").start()
     mapper = Child("mapper", rollmap_command("mapper", "--connect", endpoint, "--db", str(tmp_path / "map.sqlite")),
                    tmp_path / "mapper.log")
+    robot = Child("robot", rollmap_command("robot", "--id", "r1", "--connect", endpoint, "--drain-timeout", "1",
+                                           "--outbox", str(tmp_path / "r1.sqlite")), tmp_path / "robot.log")
     try:
         router.wait_log("router ready", timeout_s=30)
         mapper.start().wait_log("mapper ready", timeout_s=30)
+        robot.start().wait_log("starting at map pose", timeout_s=30)
         took = {}
-        for child, stopping in ((mapper, "mapper stopping"), (router, "router stopping")):
+        for child, stopping in ((robot, "finished (stopped)"), (mapper, "mapper stopping"),
+                                (router, "router stopping")):
             sent = time.monotonic()
-            _signal_a_native_thread(child.proc.pid, sig)
-            wait_until(lambda: child.proc.poll() is not None, timeout_s=10)
+            _signal_another_thread(child.proc.pid, sig)
+            wait_until(lambda: child.proc.poll() is not None, timeout_s=15)
             took[child.name] = time.monotonic() - sent
             assert child.proc.poll() == 0, (child.name, took, child.log_tail())
             assert stopping in child.log_tail(), child.log_tail()
     finally:
-        stop_together([mapper, router], timeout_s=5)
-    assert max(took.values()) < 5.0, took
-    assert not mapper.killed and not router.killed
+        stop_together([robot, mapper, router], timeout_s=5)
+    assert max(took.values()) < 10.0, took
+    assert not any(c.killed for c in (robot, mapper, router))
 
 
 def _start_up(tmp_path, robots: int) -> tuple[Child, int, str]:

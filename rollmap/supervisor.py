@@ -33,11 +33,21 @@ from rollmap.supervised import SUPERVISOR_PID_ENV
 log = logging.getLogger(__name__)
 
 
+_handed_out_ports: set[int] = set()
+"""Every port `free_tcp_port` returned in this process."""
+
+
 def free_tcp_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
+    """A TCP port on 127.0.0.1 that nothing listens on right now, and that this process was not given
+    before: two calls in a row can get the same ephemeral port (6 in 200,000 pairs here), and a test
+    or a fleet that takes two ports before its children bind them would start two on one."""
+    while True:
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+            sock.bind(("127.0.0.1", 0))
+            port = sock.getsockname()[1]
+        if port not in _handed_out_ports:
+            _handed_out_ports.add(port)
+            return port
 
 
 def tcp_port_in_use(port: int) -> bool:

@@ -13,9 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -26,6 +24,7 @@ import zenoh  # noqa: E402
 from schemas import keys  # noqa: E402
 from services.estimator.outbox import Outbox, OutboxPublisher  # noqa: E402
 from services.mapper.synthetic import seeded_drive  # noqa: E402
+from services.signals import stop_on_signals  # noqa: E402
 from services.zenoh_config import client_config  # noqa: E402
 
 
@@ -42,9 +41,7 @@ def main() -> int:
     parser.add_argument("--drain-timeout", type=float, default=120.0)
     parser.add_argument("--stay", action="store_true", help="keep running (and the token alive) until SIGINT")
     args = parser.parse_args()
-    stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop = stop_on_signals()
     observations = seeded_drive(args.robot, args.run, args.count, args.seed, row_y_m=args.row_y)
     outbox = Outbox(args.outbox)
     with zenoh.open(client_config(args.connect)) as session:

@@ -96,7 +96,8 @@ def test_api_link_drop_does_not_flap_robots_offline(service_children, tmp_path, 
     _wait(lambda: all(_online(url).get(f"fl{i}") for i in range(3)), 20, "robots online")
     router.proc.send_signal(signal.SIGKILL)
     router.proc.wait(10)
-    time.sleep(0.5)
+    # at once: the clients retry about 1, 3 and 7 s after the drop, so a router that is not back
+    # for the first retry leaves the tokens away for 3 s, past the API's 1.5 s debounce
     router2 = router_child(tmp_path, free_port).start()
     service_children.append(router2)
     router2.wait_tcp(free_port)

@@ -59,9 +59,9 @@ def test_publisher_resends_only_stale_observations(service_children, tmp_path, f
         sub = session.declare_subscriber(keys.robot_key("r1", "observation"),
                                          lambda s: received.append((time.monotonic(), s.payload.to_bytes())))
         time.sleep(0.5)
-        t0 = time.monotonic()
         sender = OutboxPublisher(session, "r1", box, resend_after_s=resend_after_s, tick_s=0.02)
         box.add("run", 1, b"stored, not yet handed over")
+        t0 = time.monotonic()  # after the add's synced commit, which the sender's first tick may wait for
         time.sleep(0.5)
         early = list(received)
         time.sleep(1.2)  # past the one re-send due at ~1.0 s, before the next ones at ~2.0 s

@@ -40,7 +40,7 @@ def waited_log(config, caplog, wait_s: float) -> tuple[list[logging.LogRecord], 
     with caplog.at_level(logging.INFO, logger="services.zenoh_config"), pytest.raises(OpenInterrupted):
         watcher.start()
         open_session(config, stop)
-    watcher.join()
+    watcher.join(timeout=30)  # bounded: pytest-timeout's SIGALRM may land on a Zenoh thread
     return [r for r in caplog.records if r.name == "services.zenoh_config"], time.monotonic() - started
 
 

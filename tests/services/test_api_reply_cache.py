@@ -50,7 +50,9 @@ def test_a_map_update_is_served_stale_once_then_refreshed():
         first = await cache.get("cells", mapper.fetch)
         mapper.generation = 1  # the mapper published an update
         stale = await cache.get("cells", mapper.fetch)  # served at once, refresh started
-        await asyncio.sleep(0.1)
+        deadline = time.monotonic() + 10.0  # the refresh runs in a worker thread, which a loaded machine may delay
+        while cache._inflight and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
         fresh = await cache.get("cells", mapper.fetch)
         return first, stale, fresh
 

@@ -206,7 +206,7 @@ def test_queries_during_ingest_see_whole_batches(zenoh_router, mapper_service):
             meta_replies.append(meta)
             if meta["observations_applied"] >= total:
                 break
-        publisher.join()
+        publisher.join(timeout=60)  # bounded: pytest-timeout's SIGALRM may land on a Zenoh thread
     applied = [m["observations_applied"] for m in meta_replies]
     assert applied[-1] == total
     assert applied == sorted(applied)

@@ -23,8 +23,11 @@ from rollmap.cli import main
 from rollmap.supervisor import Child, free_tcp_port, rollmap_command, wait_until
 from services.estimator.outbox import Outbox
 
-DURATION_S = 70
+DURATION_S = 90
 TIME_SCALE = 4
+EVALUATE_AT_S = 55
+"""When `rollmap evaluate` starts (s after `up`): the robots have mapped more than 1000 cells by then,
+and it keeps 35 s to finish before ``--duration`` stops the API (it took 19 s under 8 busy loops)."""
 
 
 def test_up_five_robots_map_the_default_world(tmp_path):
@@ -46,7 +49,7 @@ def test_up_five_robots_map_the_default_world(tmp_path):
         robots = httpx.get(f"{url}/v1/robots").json()["robots"]
         assert sorted(r["robot_id"] for r in robots) == ["r1", "r2", "r3", "r4", "r5"]
 
-        time.sleep(max(0.0, DURATION_S - 15 - (time.monotonic() - started)))
+        time.sleep(max(0.0, EVALUATE_AT_S - (time.monotonic() - started)))
         out = subprocess.run(rollmap_command("evaluate", "--api", url, "--json"), capture_output=True,
                              text=True, timeout=120, check=True)
         score = json.loads(out.stdout.strip().splitlines()[-1])

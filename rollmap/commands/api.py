@@ -27,6 +27,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import signal
     import sys
 
     import uvicorn
@@ -51,5 +52,8 @@ def run(args: argparse.Namespace) -> int:
     except (CredentialsError, ZenohConfigError) as exc:
         print(f"rollmap api: {exc}", file=sys.stderr)
         return 2
+    # uvicorn stops on SIGTERM, then raises it again under the handler that was there before it; the
+    # default one would end a cleanly stopped API with -15 (a failure to Docker and systemd), this one with 0
+    signal.signal(signal.SIGTERM, lambda *_: None)
     uvicorn.run(app, host=args.host, port=args.port, log_config=None, access_log=False, timeout_graceful_shutdown=5)
     return 0

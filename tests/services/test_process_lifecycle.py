@@ -218,6 +218,26 @@ def test_a_signal_taken_by_a_native_thread_stops_the_router_the_mapper_and_a_rob
     assert not any(c.killed for c in (robot, mapper, router))
 
 
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_running_api_stops_with_exit_0_on_a_signal(tmp_path, sig):
+    """uvicorn raises the SIGTERM it stopped on again once it has shut down: under the default handler
+    the API ended with -15, which Docker and systemd record as a failure."""
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    port = free_tcp_port()
+    router = Child("router", rollmap_command("router", "--listen", endpoint), tmp_path / "router.log").start()
+    api = Child("api", rollmap_command("api", "--connect", endpoint, "--host", "127.0.0.1", "--port", str(port)),
+                tmp_path / "api.log")
+    try:
+        router.wait_log("router ready", timeout_s=30)
+        api.start().wait_http_ok(f"http://127.0.0.1:{port}/healthz", timeout_s=30)
+        api.proc.send_signal(sig)
+        code = api.proc.wait(timeout=20)
+    finally:
+        stop_together([api, router], timeout_s=5)
+    assert code == 0, api.log_tail()
+    assert "Traceback" not in api.log_tail(100_000), api.log_tail()
+
+
 def _start_up(tmp_path, robots: int) -> tuple[Child, int, str]:
     """``rollmap up --robots N`` at 4x real time until the API sees every robot online; (child, router
     port, API URL)."""

@@ -292,8 +292,8 @@ def write_fleet_secrets(root: str | Path, robot_ids: Iterable[str], *, rotate: I
     os.chmod(layout.root, 0o700)
     rotate = {check_user(u) for u in (rotate or ())}
     existing = layout.existing_users()
-    if missing := sorted(rotate - existing):  # the first of them named
-        user = missing[0]
+    if missing := rotate - existing:
+        user = min(missing)  # the first of them named
         robot_id = robot_of_user(user)
         robots = "" if robot_id is None else f" --robots {robot_id}"
         raise CredentialsError(f"cannot rotate {user!r}: it has no credentials ({layout.credential_file(user)} "

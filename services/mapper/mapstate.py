@@ -195,27 +195,15 @@ class MapState:
         (`TerrainGrid.fuse`)."""
         result = BatchResult()
         accepted: list[tuple[TerrainObservation, Progress]] = []
-        progress = self.progress
         for obs in observations:
-            key = (obs.robot_id, obs.run_id)
-            prog = progress.get(key)
+            prog = self._consume(result, (obs.robot_id, obs.run_id), obs.seq)
             if prog is None:
-                prog = progress[key] = Progress()
-            elif prog.contains(obs.seq):
                 result.duplicates += 1
-                result.acknowledge.add(key)
                 continue
-            prog.add(obs.seq)
             prog.last_applied_unix_s = now_unix_s
-            result.progress.add(key)
             accepted.append((obs, prog))
         for robot_id, run_id, seq in refused:
-            prog = progress.setdefault((robot_id, run_id), Progress())
-            if prog.contains(seq):
-                result.acknowledge.add((robot_id, run_id))
-            else:
-                prog.add(seq)
-                result.progress.add((robot_id, run_id))
+            self._consume(result, (robot_id, run_id), seq)
         if not accepted:
             return result
         weights = drift_weights(np.array([obs.distance_since_fix_m for obs, _ in accepted]),
@@ -270,6 +258,20 @@ class MapState:
         return result
 
     # ---- answers to the queryables -------------------------------------------------------------
+
+    def _consume(self, result: BatchResult, key: tuple[str, str], seq: int) -> Progress | None:
+        """Take ``seq`` of run ``key``: its progress, now holding ``seq`` (the run has progress to
+        publish), or None when it already held it (a re-send, acknowledged again). Applied and
+        refused observations are consumed alike."""
+        prog = self.progress.get(key)
+        if prog is None:
+            prog = self.progress[key] = Progress()
+        elif prog.contains(seq):
+            result.acknowledge.add(key)
+            return None
+        prog.add(seq)
+        result.progress.add(key)
+        return prog
 
     def cell_fields(self, ix: int, iy: int, state: CellState) -> dict:
         """One cell as the JSON-ready fields of `Cell`, in its order (for `cell_model` and map updates)."""

@@ -190,7 +190,7 @@ class PreparedDataset:
     def training_set(self, index: np.ndarray, *, with_stretches: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Feature rows and labels of windows ``index``, then every stretch window with ``with_stretches``:
         one place builds what the protocol folds and the row-labelled runs' classifier train on."""
-        x, y = self.window_matrix(index), self.window_labels[index]
+        x, y = self.window_matrix(index), self.windows.label[index].astype(str)
         if with_stretches:
             return np.vstack([x, self.stretch_features]), np.concatenate([y, self.stretch_labels])
         return x, y

@@ -9,8 +9,8 @@ file and the reason, exit 2, no traceback, and nothing started or written.
   not on stdout, where a caller reading the command's output took them for it.
 - ``rollmap up --library`` builds the robots' classifier from the library before it starts anything,
   so a library that loads but that classifier cannot use is refused by ``up``, not by every robot
-  after the router, mapper and API are up; a robot configuration ``up`` cannot check beforehand
-  (its outbox) still stops the fleet with exit 2.
+  after the router, mapper and API are up (a robot configuration ``up`` cannot check beforehand, its
+  outbox, is in ``test_up.py``).
 
 Every case runs the real command in its own process.
 """
@@ -166,19 +166,3 @@ def test_up_refuses_a_library_its_robots_cannot_classify_with_before_starting_an
     # the robot itself refuses it with the same words
     assert _refused(["robot", "--id", "r1", "--library", library, "--outbox", str(tmp_path / "r1.sqlite")]) == (
         line.replace("rollmap up: ", "rollmap robot: ", 1))
-
-
-def test_up_exits_2_when_every_robot_fails_on_a_configuration_it_could_not_check(tmp_path):
-    """Each robot's outbox is a directory: `up` does not open the robots' outboxes, each robot refuses
-    its own, and `up` stops the fleet with exit 2 instead of idling for its whole --duration."""
-    data = tmp_path / "data"
-    for k in (1, 2):
-        (data / "outbox" / f"r{k}.sqlite").mkdir(parents=True)
-    done = subprocess.run(rollmap_command("up", "--robots", "2", "--duration", "120", "--data-dir", str(data),
-                                          "--api-port", str(free_tcp_port()), "--router-port", str(free_tcp_port())),
-                          capture_output=True, text=True, timeout=100)
-    out = done.stdout + done.stderr
-    assert done.returncode == 2, out
-    assert "every robot exited on its configuration (exit code 2)" in out
-    assert "'r1': 2, 'r2': 2" in out and "'router': 0" in out
-    assert f"rollmap robot: outbox {data / 'outbox' / 'r1.sqlite'}: " in (data / "logs" / "r1.log").read_text()

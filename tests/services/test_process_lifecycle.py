@@ -115,11 +115,20 @@ STUBBORN = ("import signal, sys, time\n"
             "time.sleep(120)\n")
 
 
-def _stubborn(tmp_path, name: str, *ignored: str) -> Child:
-    """A real process that ignores the ``ignored`` signals, ready when it has logged 'ready'."""
-    child = Child(name, [sys.executable, "-c", STUBBORN, *ignored], tmp_path / f"{name}.log").start()
-    child.wait_log("ready", timeout_s=20)
+def _script_child(tmp_path, name: str, script: str, *argv: str) -> Child:
+    """A real Python process running ``script``, started and ready when it has logged 'ready'."""
+    child = Child(name, [sys.executable, "-c", script, *argv], tmp_path / f"{name}.log").start()
+    try:
+        child.wait_log("ready", timeout_s=20)
+    except BaseException:  # not left behind, a busy loop included
+        child.stop(timeout_s=2)
+        raise
     return child
+
+
+def _stubborn(tmp_path, name: str, *ignored: str) -> Child:
+    """A real process that ignores the ``ignored`` signals."""
+    return _script_child(tmp_path, name, STUBBORN, *ignored)
 
 
 def test_stop_together_shares_one_deadline_per_step_and_marks_the_killed(tmp_path):
@@ -176,9 +185,8 @@ def test_a_signal_stops_a_main_thread_that_waits_on_its_stop_event_all_the_time(
     robot of ``rollmap up`` ignored SIGINT and SIGTERM until SIGKILL). `services.signals` sets it from
     its watcher thread."""
     for k in range(8):
-        child = Child(f"hot-{k}", [sys.executable, "-c", HOT_WAIT], tmp_path / f"hot-{k}.log").start()
+        child = _script_child(tmp_path, f"hot-{k}", HOT_WAIT)
         try:
-            child.wait_log("ready", timeout_s=20)
             time.sleep(0.2)
             _signal_another_thread(child.proc.pid, sig)
             assert wait_until(lambda: child.proc.poll() is not None, timeout_s=5), f"child {k} ignored {sig!r}"

@@ -180,6 +180,20 @@ def test_up_stops_with_an_error_when_its_router_does_not_start(tmp_path):
     assert not (tmp_path / "data" / "map.sqlite").exists()
 
 
+def test_up_exits_2_when_every_robot_fails_on_a_configuration_it_could_not_check(tmp_path):
+    """Each robot's outbox is a directory: `up` does not open the robots' outboxes, each robot refuses
+    its own, and `up` stops the fleet with exit 2 instead of idling for its whole --duration."""
+    data = tmp_path / "data"
+    for k in (1, 2):
+        (data / "outbox" / f"r{k}.sqlite").mkdir(parents=True)
+    done = _up(tmp_path, "--robots", "2", "--duration", "120", timeout_s=100)
+    out = done.stdout + done.stderr
+    assert done.returncode == 2, out
+    assert "every robot exited on its configuration (exit code 2)" in out
+    assert "'r1': 2, 'r2': 2" in out and "'router': 0" in out
+    assert f"rollmap robot: outbox {data / 'outbox' / 'r1.sqlite'}: " in (data / "logs" / "r1.log").read_text()
+
+
 def test_evaluate_names_a_bad_world_or_a_missing_api_without_a_traceback(tmp_path, capsys):
     url = f"http://127.0.0.1:{free_tcp_port()}"
     for case, (text, message) in BAD_WORLDS.items():

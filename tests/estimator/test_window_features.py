@@ -127,6 +127,13 @@ def test_white_noise_has_no_corner():
 
 
 BINS_HZ = np.arange(0.0, 12.5, 0.125)  # an 8 s Welch segment's bins up to the 12 Hz fit band
+GAIN2 = observer_gain2(BINS_HZ, (300.0, 30.0))
+"""The observer's squared gain at those bins, for bandwidths of 300 and 30 rad/s."""
+
+
+def _through_the_observer(corner_hz: float) -> np.ndarray:
+    """A Lorentzian terrain part with its ``corner_hz`` over a floor, as the observer passes it to the fit."""
+    return (1e-4 / (1 + (BINS_HZ / corner_hz) ** 2) + 2e-8) * GAIN2
 
 
 @pytest.mark.parametrize("terrain_psd", [
@@ -141,8 +148,7 @@ def test_a_corner_the_band_does_not_see_is_not_read_off(terrain_psd):
     ground's cutoff), a corner at 60 Hz (the terrain part falls 0.17 dB by 12 Hz: no roll-off in
     the data), and a roll-off over the whole band (the corner runs to, or stalls
     0.085 in log short of, the lower bound 0.25 / e^3 Hz): no cutoff, the documented null."""
-    gain2 = observer_gain2(BINS_HZ, (300.0, 30.0))
-    assert math.isnan(lorentzian_cutoff_hz(BINS_HZ, terrain_psd(BINS_HZ) * gain2, 12.0, gain2))
+    assert math.isnan(lorentzian_cutoff_hz(BINS_HZ, terrain_psd(BINS_HZ) * GAIN2, 12.0, GAIN2))
 
 
 @pytest.mark.parametrize("seed", range(8))
@@ -152,22 +158,18 @@ def test_no_cutoff_above_the_fitted_band(seed):
     never the search's 241 Hz limit; and a corner inside the band (6 Hz, the twin's gravel) is
     still read within 10 %."""
     rng = np.random.default_rng(seed)
-    gain2 = observer_gain2(BINS_HZ, (300.0, 30.0))
     scatter = rng.gamma(16, 1 / 16, size=(2, BINS_HZ.size))
-    high = (1e-4 / (1 + (BINS_HZ / 100.0) ** 2) + 2e-8) * gain2 * scatter[0]
-    cutoff = lorentzian_cutoff_hz(BINS_HZ, high, 12.0, gain2)
+    cutoff = lorentzian_cutoff_hz(BINS_HZ, _through_the_observer(100.0) * scatter[0], 12.0, GAIN2)
     assert math.isnan(cutoff) or cutoff <= MAX_READ_OFF_BAND_MULTIPLE * 12.0
-    gravel = (1e-4 / (1 + (BINS_HZ / 6.0) ** 2) + 2e-8) * gain2 * scatter[1]
-    assert lorentzian_cutoff_hz(BINS_HZ, gravel, 12.0, gain2) == pytest.approx(6.0, rel=0.1)
+    gravel = _through_the_observer(6.0) * scatter[1]
+    assert lorentzian_cutoff_hz(BINS_HZ, gravel, 12.0, GAIN2) == pytest.approx(6.0, rel=0.1)
 
 
 def test_a_corner_just_above_the_band_is_still_read_off():
     """A 16 Hz corner rolls the terrain part off by 1.9 dB at the band's 12 Hz top: a measured
     corner, read off near 16 Hz, not null (a null cost the paper classifier a fifth of the twin's
     2.5 s gravel windows when every read-off above 12 Hz was dropped)."""
-    gain2 = observer_gain2(BINS_HZ, (300.0, 30.0))
-    psd = (1e-4 / (1 + (BINS_HZ / 16.0) ** 2) + 2e-8) * gain2
-    assert lorentzian_cutoff_hz(BINS_HZ, psd, 12.0, gain2) == pytest.approx(16.0, rel=0.1)
+    assert lorentzian_cutoff_hz(BINS_HZ, _through_the_observer(16.0), 12.0, GAIN2) == pytest.approx(16.0, rel=0.1)
 
 
 @pytest.mark.parametrize("seed", range(5))

@@ -151,9 +151,7 @@ def test_a_robot_with_a_backlog_on_a_nearly_full_disk_starts_resends_it_and_repo
     with sqlite3.connect(outbox) as db:
         db.executemany("INSERT INTO outbox (run_id, seq, payload) VALUES ('old-run', ?, ?)",
                        ((seq, b'{"seq": %d}' % seq + bytes(900)) for seq in range(6000)))
-    db.close()
-    with sqlite3.connect(outbox) as db:
-        db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
     db.close()
     done, statuses, backlog = _robot_until_its_disk_is_full(endpoint, small_disk, outbox)
     assert done.returncode == 2, done.stderr[-3000:]

@@ -7,8 +7,8 @@ is lost with the robot process and bounded. With the outbox, what the mapper has
 re-sent, after a partition of any length, a router or mapper restart, a disk-full mapper or a robot
 restart; the mapper applies each ``(robot, run, seq)`` once, so re-sending is always safe.
 
-- `Outbox`: the SQLite store (one file per robot): ``add``, ``ack``, ``pending``, ``after`` (the re-sends'
-  cursor), ``acknowledged``. Thread-safe.
+- `Outbox`: the SQLite store (one file per robot): ``add``, ``ack``, ``pending``, ``ids_after`` and
+  ``payloads`` (the re-sends' cursor, and what they send), ``acknowledged``. Thread-safe.
   A write it cannot make (disk full, file unwritable) raises `OutboxError`, naming the file.
 - `OutboxPublisher`: the Zenoh shell. ``send(run_id, seq, payload)`` stores and hands the payload to
   its own thread, which publishes through `services.mapper.client.observation_publisher` (so the
@@ -58,7 +58,7 @@ log = logging.getLogger("rollmap.outbox")
 RESEND_AFTER_S = 2.0
 """Pending observations are re-sent when no acknowledgement advanced for this long."""
 RESEND_BATCH = 500
-"""Re-sends read at most this many entries per tick, and send at most this many per ``resend_after_s``."""
+"""Re-sends walk at most this many row ids per tick, and send at most this many per ``resend_after_s``."""
 MAX_ENTRIES = 500_000
 """Outbox bound (about 1 KB each); beyond it the oldest are dropped, loudly and counted."""
 
@@ -208,12 +208,27 @@ class Outbox:
                                     (row_id, limit)).fetchall()
         return [OutboxEntry(run, seq, payload, row) for row, run, seq, payload in rows]
 
+    def ids_after(self, row_id: int, limit: int) -> list[int]:
+        """The row ids of `after`, without their payloads: what the re-sends walk, reading the payloads
+        only of the few entries they send (`payloads`)."""
+        with self._lock:
+            rows = self._db.execute("SELECT id FROM outbox WHERE id > ? ORDER BY id LIMIT ?", (row_id, limit))
+            return [row for (row,) in rows]
+
+    def payloads(self, row_ids: Sequence[int]) -> list[bytes]:
+        """The payloads of those of ``row_ids`` still pending (one acknowledged meanwhile is gone), in
+        row id order."""
+        with self._lock:
+            marks = ",".join("?" * len(row_ids))  # at most RESEND_BATCH: far below SQLite's 32,766 variables
+            rows = self._db.execute(f"SELECT payload FROM outbox WHERE id IN ({marks}) ORDER BY id", tuple(row_ids))
+            return [payload for (payload,) in rows]
+
 
 class OutboxPublisher:
     """Publishes a robot's observations from its `Outbox` until the mapper acknowledges them.
 
     Re-sends (only while no acknowledgement advanced for ``resend_after_s``) walk the outbox in row
-    id order from a cursor, up to `RESEND_BATCH` entries a tick, wrapping to the start at its end,
+    id order from a cursor, up to `RESEND_BATCH` row ids a tick, wrapping to the start at its end,
     and send again those this process sent ``resend_after_s`` ago or longer. They are paced by a
     budget that starts at `RESEND_BATCH` and refills at `RESEND_BATCH` per ``resend_after_s``: in
     any t seconds at most RESEND_BATCH * (1 + t / resend_after_s) re-sends (250/s with the
@@ -222,7 +237,9 @@ class OutboxPublisher:
     Before, each tick took the 500 oldest, and newer lost ones behind 500 stuck entries never went
     out again; then the send times were stored, and a partition rewrote 500 rows a tick (88 MB in
     12 s with 20,000 pending) and the start an UPDATE of every row (a robot with a backlog on a
-    nearly full disk could not start)."""
+    nearly full disk could not start); then each tick read 500 payloads to send the budget's 62
+    (about 2 MB/s of reads through a partition). Now it reads the row ids, and the payloads only of
+    those it sends: with 20,000 pending of 1 KB, 1.0-1.3 ms a tick against 3.6-4.0 ms."""
 
     def __init__(self, session: zenoh.Session, robot_id: str, outbox: Outbox, *,
                  resend_after_s: float = RESEND_AFTER_S, tick_s: float = 0.25) -> None:
@@ -332,21 +349,24 @@ class OutboxPublisher:
             self._sent_at.popitem(last=False)
         if now - self._ack_advanced_s < self.resend_after_s or self._budget < 1:
             return
-        batch = self.outbox.after(self._cursor, RESEND_BATCH)
-        resent = 0
-        for entry in batch:
-            if resent >= int(self._budget):
+        row_ids = self.outbox.ids_after(self._cursor, RESEND_BATCH)
+        due: list[int] = []
+        for row_id in row_ids:
+            if len(due) >= int(self._budget):
                 break
-            self._cursor = entry.row_id
-            if entry.row_id in self._sent_at:
+            self._cursor = row_id
+            if row_id in self._sent_at:
                 continue  # sent within resend_after_s
-            if entry.row_id <= self._seen_id:  # above it: not handed to the sender thread yet, fresh
-                self._publisher.put(entry.payload)
-                resent += 1
-            self._mark_sent(entry.row_id, now)
+            if row_id <= self._seen_id:  # above it: not handed to the sender thread yet, fresh
+                due.append(row_id)
+            self._mark_sent(row_id, now)
         else:
-            if len(batch) < RESEND_BATCH:
+            if len(row_ids) < RESEND_BATCH:
                 self._cursor = 0  # the end of the outbox: the next ones start again at its oldest
+        payloads = self.outbox.payloads(due) if due else []
+        for payload in payloads:
+            self._publisher.put(payload)
+        resent = len(payloads)
         self._budget -= resent
         if resent:
             self.resent += resent

@@ -45,6 +45,20 @@ def test_outbox_bound_drops_oldest_and_counts(tmp_path):
     box.close()
 
 
+def test_resends_read_ids_and_only_the_payloads_they_send(tmp_path):
+    """What a re-send tick reads: the ids after its cursor, then the payloads of the few it sends,
+    of which one acknowledged in between is gone rather than sent again."""
+    box = Outbox(tmp_path / "c.outbox")
+    for seq in range(6):
+        box.add("run", seq, b"obs-%d" % seq)
+    ids = box.ids_after(0, 4)
+    assert ids == [e.row_id for e in box.pending(4)]
+    assert box.ids_after(ids[-1], 100) == [e.row_id for e in box.pending()[4:]]
+    box.ack("run", 1)
+    assert box.payloads([ids[3], ids[0], ids[2]]) == [b"obs-2", b"obs-3"]  # oldest first, seq 0 acknowledged
+    box.close()
+
+
 def test_publisher_resends_only_stale_observations(service_children, tmp_path, free_port):
     """No acknowledgement ever comes here, so everything pending is re-sent after ``resend_after_s``.
     What a previous process left goes out at the first tick. An observation stored but not yet

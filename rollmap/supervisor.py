@@ -21,9 +21,11 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import urllib.error
 import urllib.request
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
@@ -124,42 +126,52 @@ class Child:
             code = None if self.proc is None else self.proc.returncode
             raise ChildFailed(f"{self.name} exited with code {code}:\n{self.log_tail()}")
 
-    def wait_tcp(self, port: int, timeout_s: float = 20.0) -> None:
-        """Until something accepts connections on 127.0.0.1:port."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            self._check_running()
+    def wait_tcp(self, port: int, timeout_s: float = 20.0, abort: threading.Event | None = None) -> bool:
+        """Until something accepts connections on 127.0.0.1:port (True) or ``abort`` is set (False)."""
+        def accepting() -> bool:
             try:
                 with socket.create_connection(("127.0.0.1", port), timeout=0.5):
-                    return
+                    return True
             except OSError:
-                time.sleep(0.1)
-        raise ChildFailed(f"{self.name}: port {port} not open after {timeout_s:g} s:\n{self.log_tail()}")
+                return False
 
-    def wait_http_ok(self, url: str, timeout_s: float = 30.0) -> None:
-        """Until GET url answers 200."""
-        deadline = time.monotonic() + timeout_s
-        last = ""
-        while time.monotonic() < deadline:
-            self._check_running()
+        return self._wait(accepting, 0.1, timeout_s, abort, lambda: f"port {port} not open after {timeout_s:g} s")
+
+    def wait_http_ok(self, url: str, timeout_s: float = 30.0, abort: threading.Event | None = None) -> bool:
+        """Until GET url answers 200 (True) or ``abort`` is set (False)."""
+        last = [""]
+
+        def answers_ok() -> bool:
             try:
                 with urllib.request.urlopen(url, timeout=2.0) as resp:
-                    if resp.status == 200:
-                        return
+                    return resp.status == 200
             except (urllib.error.URLError, OSError) as exc:
-                last = str(exc)
-            time.sleep(0.2)
-        raise ChildFailed(f"{self.name}: {url} not ready after {timeout_s:g} s ({last}):\n{self.log_tail()}")
+                last[0] = str(exc)
+                return False
 
-    def wait_log(self, text: str, timeout_s: float = 20.0) -> None:
-        """Until ``text`` appears in the child's log."""
+        return self._wait(answers_ok, 0.2, timeout_s, abort,
+                          lambda: f"{url} not ready after {timeout_s:g} s ({last[0]})")
+
+    def wait_log(self, text: str, timeout_s: float = 20.0, abort: threading.Event | None = None) -> bool:
+        """Until ``text`` appears in the child's log (True) or ``abort`` is set (False)."""
+        return self._wait(lambda: text in self.log_tail(1_000_000), 0.1, timeout_s, abort,
+                          lambda: f"'{text}' not logged after {timeout_s:g} s")
+
+    def _wait(self, ready: Callable[[], bool], every_s: float, timeout_s: float, abort: threading.Event | None,
+              failure: Callable[[], str]) -> bool:
+        """Poll ``ready`` every ``every_s``: True once it holds (checked before whether the child still
+        runs, so a child that logged its line and exited counts), False as soon as ``abort`` is set (a
+        stop asked for while the fleet still starts need not wait for every part to be ready), and
+        `ChildFailed` with ``failure()`` and the log tail once the child exits or ``timeout_s`` passes."""
+        abort = abort or threading.Event()
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            if text in self.log_tail(1_000_000):
-                return
+            if ready():
+                return True
             self._check_running()
-            time.sleep(0.1)
-        raise ChildFailed(f"{self.name}: '{text}' not logged after {timeout_s:g} s:\n{self.log_tail()}")
+            if abort.wait(every_s):
+                return False
+        raise ChildFailed(f"{self.name}: {failure()}:\n{self.log_tail()}")
 
     def interrupt(self) -> None:
         """Send SIGINT (the clean stop) without waiting; `stop` then only waits and escalates."""

@@ -194,13 +194,13 @@ def run(args: argparse.Namespace) -> int:
                 break
             child = children[name] = Child(name, argv, logs / f"{name}.log").start()
             if name == "router":
-                child.wait_tcp(args.router_port)
+                child.wait_tcp(args.router_port, abort=stop)
             elif name == "mapper":
-                child.wait_log("mapper ready", timeout_s=30)
-            elif name == "api":
-                child.wait_http_ok(f"{api_url}/readyz", timeout_s=30)
+                child.wait_log("mapper ready", timeout_s=30, abort=stop)
+            elif name == "api" and child.wait_http_ok(f"{api_url}/readyz", timeout_s=30, abort=stop):
                 print(f"rollmap API: {api_url}  (docs {api_url}/docs; logs in {logs})", flush=True)
-        log.info("fleet up: %d robots, map in %s", len(children) - len(SERVICES), data / "map.sqlite")
+        if not stop.is_set():
+            log.info("fleet up: %d robots, map in %s", len(children) - len(SERVICES), data / "map.sqlite")
         while not stop.is_set():
             if args.duration is not None and time.monotonic() - started >= args.duration:
                 break

@@ -8,6 +8,7 @@
   child that needed SIGKILL makes ``rollmap up`` exit non-zero, naming it.
 - ``rollmap up`` stops its fleet on SIGHUP (a closed terminal), and a SIGKILLed ``rollmap up``
   leaves no child behind.
+- A stop that comes while ``rollmap up`` still waits for a part to be ready ends it at once.
 - A signal that one of a process's other threads takes still stops it, and so does one that arrives
   while the main thread is inside a wait on its stop event (`services.signals`).
 
@@ -19,6 +20,7 @@ from __future__ import annotations
 import os
 import signal
 import sys
+import threading
 import time
 
 import httpx
@@ -257,6 +259,48 @@ def _start_up(tmp_path, robots: int) -> tuple[Child, int, str]:
     up.wait_log(f"rollmap API: {url}", timeout_s=90)
     assert wait_until(lambda: httpx.get(f"{url}/v1/robots").json()["online"] == robots, timeout_s=30), up.log_tail()
     return up, router_port, url
+
+
+@pytest.mark.parametrize("wait", ["wait_tcp", "wait_log", "wait_http_ok"])
+def test_a_wait_for_a_part_that_never_gets_ready_ends_when_its_abort_is_set(tmp_path, wait):
+    port = free_tcp_port()  # nothing listens there
+    argument = {"wait_tcp": port, "wait_log": "ready", "wait_http_ok": f"http://127.0.0.1:{port}/readyz"}[wait]
+    child = Child("sleeper", [sys.executable, "-c", "import time; time.sleep(60)"], tmp_path / "sleeper.log").start()
+    abort = threading.Event()
+    threading.Timer(0.5, abort.set).start()
+    try:
+        started = time.monotonic()
+        assert getattr(child, wait)(argument, timeout_s=60, abort=abort) is False
+        assert time.monotonic() - started < 5
+    finally:
+        child.stop(timeout_s=5)
+
+
+def test_up_stopped_while_it_waits_for_its_router_stops_at_once(tmp_path):
+    """A ``--zenoh-config`` file in the environment (which every part reads) has the router listen on
+    another port than ``--router-port``, so ``up`` would wait its 20 s for the router and fail; a
+    SIGINT meanwhile ends it at once, exit 0, and the router with it."""
+    router_port, other_port = free_tcp_port(), free_tcp_port()
+    config = tmp_path / "zenoh.json5"
+    config.write_text('{mode: "router", listen: {endpoints: ["tcp/127.0.0.1:%d"]}, '
+                      'scouting: {multicast: {enabled: false}}}' % other_port)
+    up = Child("up", rollmap_command("up", "--robots", "1", "--data-dir", str(tmp_path / "data"),
+                                     "--router-port", str(router_port), "--api-port", str(free_tcp_port())),
+               tmp_path / "up.log", env={"ROLLMAP_ZENOH_CONFIG": str(config)}).start()
+    fleet = f"127.0.0.1:{router_port}"
+    try:
+        assert wait_until(lambda: tcp_port_in_use(other_port), timeout_s=30), up.log_tail()
+        up.proc.send_signal(signal.SIGINT)
+        started = time.monotonic()
+        assert up.proc.wait(timeout=20) == 0, up.log_tail()
+        assert time.monotonic() - started < 10, up.log_tail()
+        left = _wait_gone(fleet, timeout_s=10)
+    finally:
+        up.stop(timeout_s=5)
+        _kill_left(fleet)
+    assert not left, left
+    log = up.log_tail(100_000)
+    assert "exit codes {'router': 0}" in log, log  # no other part was started
 
 
 def test_up_stops_its_fleet_on_sighup(tmp_path):

@@ -273,6 +273,12 @@ class OpenInterrupted(Exception):
     """The stop event was set while `open_session` still waited for the router; the message says where."""
 
 
+class SessionOpenError(ZenohConfigError):
+    """`zenoh.open` refused a config it had parsed (in a ``--zenoh-config`` file, say, a peer's listen
+    endpoint another process holds, or a TLS file that is not there): one line with Zenoh's reason, so
+    that a command exits 2 on it, not with a traceback."""
+
+
 class _Opening:
     """`zenoh.open` in a daemon thread: the caller's thread stays free to run signal handlers, and the
     process can exit while the open still waits (a daemon thread does not hold it up)."""
@@ -378,7 +384,7 @@ def _watch_for_refusal(config: zenoh.Config, finished: threading.Event) -> None:
 
 def open_session(config: zenoh.Config, stop: threading.Event) -> zenoh.Session:
     """``zenoh.open(config)``, interrupted by ``stop``: raises `OpenInterrupted` when ``stop`` is set
-    before the session is open, and the open's own error (``zenoh.ZError``) when it fails.
+    before the session is open, and `SessionOpenError` with Zenoh's reason when the open fails.
 
     A client waits for its router inside `zenoh.open` (``connect/timeout_ms = -1``, see `client_config`)
     in native code, where Python runs no signal handler: SIGINT and SIGTERM went unnoticed, silently,
@@ -409,5 +415,6 @@ def open_session(config: zenoh.Config, stop: threading.Event) -> zenoh.Session:
     finally:
         finished.set()
     if opening.error is not None:
-        raise opening.error
+        raise SessionOpenError(f"Zenoh cannot open the session: {zenoh_error_text(opening.error, in_file=False)}") \
+            from opening.error
     return opening.session

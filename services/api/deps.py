@@ -14,7 +14,7 @@ import signal
 import sys
 import threading
 from dataclasses import dataclass
-from typing import Iterator
+from typing import Iterator, NoReturn
 
 import zenoh
 from fastapi import Request
@@ -25,7 +25,7 @@ from services.api.fleet import FleetRegistry, FleetWatcher
 from services.api.mapper_client import MapperClient, selector
 from services.api.reply_cache import MapGeneration, ReplyCache
 from services.api.settings import ApiSettings
-from services.zenoh_config import OpenInterrupted, open_session
+from services.zenoh_config import OpenInterrupted, SessionOpenError, open_session
 
 log = logging.getLogger(__name__)
 
@@ -70,7 +70,8 @@ def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
 
 
 def _open_session(config: zenoh.Config) -> zenoh.Session:
-    """The session; on SIGINT/SIGTERM while no router answers, the process ends at once with exit 0.
+    """The session; on SIGINT/SIGTERM while no router answers, the process ends at once with exit 0,
+    and with exit 2 and one line when Zenoh cannot open a session with the config.
 
     Nothing has started then (uvicorn binds its port only after the lifespan's startup), and any
     exception out of the lifespan would come out of uvicorn as a page of traceback and exit 3. The
@@ -81,10 +82,17 @@ def _open_session(config: zenoh.Config) -> zenoh.Session:
         with _stop_on_signals(stop):
             return open_session(config, stop)
     except OpenInterrupted as exc:
-        log.info("api %s", exc)
-        logging.shutdown()
-        sys.stdout.flush()
-        os._exit(0)
+        _exit_now(0, logging.INFO, f"api {exc}")
+    except SessionOpenError as exc:  # a config Zenoh parsed but cannot open (a listen port in use, say)
+        _exit_now(2, logging.ERROR, str(exc))
+
+
+def _exit_now(code: int, level: int, message: str) -> NoReturn:
+    """Log ``message``, flush, and end the process with ``code`` before uvicorn starts anything."""
+    log.log(level, "%s", message)
+    logging.shutdown()
+    sys.stdout.flush()
+    os._exit(code)
 
 
 @contextlib.contextmanager

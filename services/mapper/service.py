@@ -520,9 +520,10 @@ class MapperService:
 def run_mapper(settings: MapperSettings, config: zenoh.Config) -> int:
     """Run until SIGINT/SIGTERM (also while it still waits for the router: 0 then); closes the session
     and the database cleanly. Returns 2 at once when the database cannot be the map (not SQLite,
-    another program's or kind's file, a corrupt one, another resolution) or the settings are impossible."""
+    another program's or kind's file, a corrupt one, another resolution), the settings are impossible
+    or Zenoh cannot open a session with the config."""
     from services.signals import stop_on_signals
-    from services.zenoh_config import OpenInterrupted, init_zenoh_log, open_session
+    from services.zenoh_config import OpenInterrupted, SessionOpenError, init_zenoh_log, open_session
 
     stop = stop_on_signals()
     init_zenoh_log("error")
@@ -531,6 +532,9 @@ def run_mapper(settings: MapperSettings, config: zenoh.Config) -> int:
     except OpenInterrupted as exc:  # Ctrl-C before any router answered: the map was not even opened
         log.info("mapper %s", exc)
         return 0
+    except SessionOpenError as exc:  # a config Zenoh parsed but cannot open (a listen port in use, say)
+        log.error("%s", exc)
+        return 2
     with session:
         try:
             service = MapperService(session, settings)

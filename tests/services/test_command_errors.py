@@ -5,6 +5,8 @@ file and the reason, exit 2, no traceback, and nothing started or written.
   by ``$ROLLMAP_ZENOH_CONFIG``), and a ``--connect``/``--listen`` endpoint Zenoh cannot parse, for
   ``rollmap mapper``, ``api``, ``robot`` and ``router``: they ended in a Python traceback with
   Zenoh's multi-line parser text and the Rust source line that raised it (the router: on stdout).
+- A config that parses but that ``zenoh.open`` refuses (a peer's listen port in use) is one error line
+  and exit 2 in the mapper, the API and the robot, not a traceback.
 - ``rollmap robot``, ``sim`` and ``paper`` print their errors on stderr, as every other command does,
   not on stdout, where a caller reading the command's output took them for it.
 - ``rollmap up --library`` builds the robots' classifier from the library before it starts anything,
@@ -98,6 +100,28 @@ def test_the_router_names_a_listen_endpoint_it_cannot_open_on_stderr():
     assert done.stderr.splitlines() == [
         "rollmap router: cannot start (--listen tcp/127.0.0.1:99999): invalid port value"]
     assert "rollmap router" not in done.stdout and "Traceback" not in done.stdout
+
+
+@pytest.mark.parametrize("command", ["mapper", "api", "robot"])
+def test_a_zenoh_config_that_parses_but_cannot_be_opened_is_one_error_line(tmp_path, command):
+    """A peer config whose listen port another process holds parses, and only ``zenoh.open`` fails:
+    that was a traceback (the API's out of uvicorn's startup, exit 3). The mapper and the API log
+    the line (after uvicorn's startup lines), the robot prints it."""
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", 0))
+        holder.listen()
+        port = holder.getsockname()[1]
+        config = tmp_path / "peer.json5"
+        config.write_text('{mode: "peer", listen: {endpoints: ["tcp/127.0.0.1:%d"]}, '
+                          'scouting: {multicast: {enabled: false}}}' % port)
+        done = subprocess.run(rollmap_command(*_service_argv(command, tmp_path), "--zenoh-config", str(config)),
+                              capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert "Traceback" not in done.stdout + done.stderr, done.stderr
+    reason = f"Zenoh cannot open the session: Can not create a new TCP listener bound to tcp/127.0.0.1:{port}: "
+    [line] = [line for line in done.stderr.splitlines() if reason in line]
+    assert "Address already in use" in line and ".rs:" not in line, line
+    assert not (tmp_path / "map.sqlite").exists()  # the map is opened only with a session
 
 
 def test_robot_errors_are_one_line_on_stderr(tmp_path):

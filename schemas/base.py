@@ -26,7 +26,9 @@ RobotId = Annotated[str, StringConstraints(pattern=ROBOT_ID_PATTERN)]
 RunId = Annotated[str, StringConstraints(pattern=RUN_ID_PATTERN)]
 Label = Annotated[str, StringConstraints(pattern=r"^[a-z0-9][a-z0-9_]{0,47}$")]
 """Terrain labels (``tar_road``, ``unknown``): one lower-case word with underscores."""
-Seq = Annotated[int, Field(ge=0, le=2**63 - 1)]
+SEQ_MAX = 2**63 - 1
+"""The largest seq: what SQLite's INTEGER (int64) stores."""
+Seq = Annotated[int, Field(ge=0, le=SEQ_MAX)]
 Probability = Annotated[float, Field(ge=0.0, le=1.0)]
 NonNegative = Annotated[float, Field(ge=0.0)]
 SchemaVersion = Annotated[int, Field(ge=SCHEMA_VERSION, le=SCHEMA_VERSION, json_schema_extra={"const": SCHEMA_VERSION})]

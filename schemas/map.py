@@ -10,7 +10,7 @@ from typing import Annotated, Literal
 
 from pydantic import Field, StringConstraints, model_validator
 
-from schemas.base import MAX_LABELS, Label, NonNegative, Probability, RobotId, RunId, Seq, WireModel
+from schemas.base import MAX_LABELS, SEQ_MAX, Label, NonNegative, Probability, RobotId, RunId, Seq, WireModel
 
 MAX_UPDATE_CELLS = 4096
 """A map update lists at most this many changed cells; bigger batches are split."""
@@ -230,7 +230,7 @@ class ObservationAck(WireModel):
 
     robot_id: RobotId
     run_id: RunId
-    acked_seq: int = Field(ge=-1, le=2**63 - 1)
+    acked_seq: int = Field(ge=-1, le=SEQ_MAX)
     missing: int = Field(ge=0, description="seqs below the highest applied one still missing")
     time_unix_s: float
     above: tuple[tuple[Seq, Seq], ...] = Field(

@@ -22,7 +22,7 @@ from types import MappingProxyType
 import msgspec
 import numpy as np
 
-from schemas.base import MAX_LABELS, SCHEMA_VERSION
+from schemas.base import MAX_LABELS, SCHEMA_VERSION, SEQ_MAX
 from schemas.map import (
     MAX_GRID_CELLS,
     MAX_REPLY_CELLS,
@@ -41,8 +41,8 @@ from schemas.robot import TerrainObservation, odom_to_map
 from services.mapper.grid import UNKNOWN, CellIndex, CellState, TerrainGrid, drift_weights, rasterise_paths
 from services.mapper.runstats import SPEED_BIN_MPS, GroupAccumulator, RunAccumulator, speed_bin
 
-_SEQ_END = 2**63
-"""Above every valid seq (they are at most 2**63 - 1): the upper end for interval searches."""
+_SEQ_END = SEQ_MAX + 1
+"""Above every valid seq: the upper end for interval searches."""
 
 GroupKey = tuple[str, str, int]
 """(run_id, label, speed bin)."""

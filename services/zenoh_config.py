@@ -54,6 +54,12 @@ WAIT_NOTICE_S = 1.0
 answers within milliseconds)."""
 REFUSAL_CHECK_S = 1.0
 """How often `open_session`, while it waits, checks whether the router is up but refuses the session."""
+RECONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 500, "period_increase_factor": 1.5}
+"""A client's (re)connection attempts: every 0.25 s, then every 0.5 s. Zenoh's default (1 s, doubling
+up to 4 s) tried again 1, 3 and 7 s after a router went: a router restarted in 1.2 s (0.4 s of it its
+own start) had every liveliness token away for 3.0 s, past the API's 1.5 s offline debounce; with
+these, 1.64 s, the clients back 0.03 s after its port opened. Against a router that is away, an
+attempt is one refused TCP connect."""
 TCP_CHECK_TIMEOUT_S = 0.5
 """Connect timeout of that check's TCP probe of each router endpoint."""
 REFUSAL_FAST_S = 2.0
@@ -121,6 +127,7 @@ def client_config(
         config = _base("client")
         _insert_endpoints(config, "connect", _endpoints(connect))
         config.insert_json5("connect/timeout_ms", "-1" if wait_for_router else "0")
+        config.insert_json5("connect/retry", json.dumps(RECONNECT_RETRY))
     credentials_path = credentials_file or os.environ.get(CREDENTIALS_ENV) or None
     if credentials_path:
         authenticate(config, credentials_path)

@@ -5,10 +5,16 @@ debounce rule is testable without Zenoh. ``FleetWatcher`` is the thin Zenoh shel
 subscriber per message kind (bounded declarations, whatever the fleet size) whose callbacks only
 decode and hand the message to the registry.
 
-Debounce: when the API's own link to the router drops, Zenoh delivers a DELETE for every
-liveliness token and PUTs again on reconnect. A robot is therefore reported offline only after
-its token has been gone for ``offline_debounce_s``; a token that comes back within that time
-never makes it flicker.
+Debounce: a robot is reported offline only after its token has been gone for
+``offline_debounce_s``; a token that comes back within that time never makes it flicker.
+
+The API's own link: when it drops (a router restart), Zenoh delivers a DELETE for every liveliness
+token and PUTs them again once the API and the robots are back on a router, which took 3 s and more
+after a 1.2 s restart, past the debounce. So the watcher also follows the API's transports to
+routers: while it has none, the robots keep what they were when the link went (the API cannot see
+them, which ``router_connected`` says), and a token that went with the link counts as gone only from
+the link's return, when the robots reconnect too (within a retry period, 0.5 s, of the router;
+`services.zenoh_config.RECONNECT_RETRY`).
 """
 
 from __future__ import annotations
@@ -50,6 +56,12 @@ class FleetRegistry:
     _robots: dict[str, RobotRecord] = field(default_factory=dict)
     _lock: threading.Lock = field(default_factory=threading.Lock)
     rejected: int = 0
+    _link_down_since_s: float | None = None
+    """Since when the API has had no router (None: it has one, as when its session opened)."""
+    _last_outage_s: tuple[float, float] | None = None
+    """When the API's last outage began and ended."""
+    _routers: set[str] = field(default_factory=set)
+    """The routers the API's session has a transport to (their Zenoh ids)."""
 
     def _record(self, robot_id: str, now_s: float) -> RobotRecord:
         rec = self._robots.get(robot_id)
@@ -89,10 +101,40 @@ class FleetRegistry:
         with self._lock:
             self.rejected += 1
 
+    def router_transport(self, router_zid: str, opened: bool, now_s: float) -> None:
+        """A transport of the API's own session to a router opened or closed: the link is down from
+        the close of the last one to the opening of the next."""
+        with self._lock:
+            if opened:
+                self._routers.add(router_zid)
+                if self._link_down_since_s is not None:
+                    self._last_outage_s = (self._link_down_since_s, now_s)
+                    self._link_down_since_s = None
+            else:
+                self._routers.discard(router_zid)
+                if not self._routers and self._link_down_since_s is None:
+                    self._link_down_since_s = now_s
+
+    @property
+    def router_connected(self) -> bool:
+        return self._link_down_since_s is None
+
     def is_online(self, rec: RobotRecord, now_s: float) -> bool:
+        """Its token is there, or went less than ``offline_debounce_s`` ago, not counting the time the
+        API had no router: a token still within its debounce when the link dropped (or deleted with
+        the link, whichever Zenoh reports first) holds through the outage and counts from its end."""
         if rec.token_alive:
             return True
-        return rec.gone_since_s is not None and now_s - rec.gone_since_s < self.offline_debounce_s
+        if rec.gone_since_s is None:
+            return False
+        with_link_since = self._link_down_since_s
+        if with_link_since is None and self._last_outage_s is not None:
+            with_link_since, back_s = self._last_outage_s
+        else:
+            back_s = None
+        if with_link_since is None or rec.gone_since_s < with_link_since - self.offline_debounce_s:
+            return now_s - rec.gone_since_s < self.offline_debounce_s
+        return back_s is None or now_s - max(rec.gone_since_s, back_s) < self.offline_debounce_s
 
     def snapshot(self, now_s: float) -> list[tuple[RobotRecord, bool]]:
         """Copies of every record with its online flag, sorted by robot id."""
@@ -123,6 +165,12 @@ class FleetWatcher:
             session.declare_subscriber(keys.robot_wildcard("status"), self._on_status),
             session.declare_subscriber(keys.robot_wildcard("observation"), self._on_observation),
         ]
+        self._transports = session.info.declare_transport_events_listener(self._on_transport, history=True)
+
+    def _on_transport(self, event: zenoh.TransportEvent) -> None:
+        if event.transport.whatami == zenoh.WhatAmI.ROUTER:
+            self.registry.router_transport(str(event.transport.zid), event.kind == zenoh.SampleKind.PUT,
+                                           self._clock())
 
     def _on_token(self, sample: zenoh.Sample) -> None:
         try:
@@ -161,6 +209,7 @@ class FleetWatcher:
             self.registry.observation(msg, self._clock())
 
     def close(self) -> None:
+        self._transports.undeclare()
         for entity in self._declared:
             entity.undeclare()
         self._declared.clear()

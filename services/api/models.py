@@ -44,6 +44,9 @@ class RobotsReply(BaseModel):
     robots: list[RobotView]
     online: int
     total: int
+    router_connected: bool = Field(
+        description="Whether the API has a link to a router; while it has none, each robot's `online` is "
+                    "what it was when the link dropped (`services.api.fleet`)")
 
 
 def map_pose(pose: Pose | None) -> MapPose | None:

@@ -86,25 +86,58 @@ def test_hung_robot_goes_offline_within_its_lease(service_children, tmp_path, fr
     _wait(lambda: _online(url).get("hung"), 30, "robot back online after it resumed")
 
 
+ROUTER_AWAY_S = 3.0
+"""A router restart longer than the API's 1.5 s offline debounce, between Zenoh's default retries."""
+
+
+def _reply(api: str) -> dict:
+    with urllib.request.urlopen(f"{api}/v1/robots", timeout=2.0) as resp:
+        return json.loads(resp.read())
+
+
 def test_api_link_drop_does_not_flap_robots_offline(service_children, tmp_path, free_port):
-    """A router restart drops the API's own link: Zenoh then deletes every liveliness token and
-    re-adds them on reconnect (~3.5 s). Robots that never left must not be reported offline."""
+    """A router away for 3 s: Zenoh deletes every liveliness token at the API and re-adds them once
+    the API and the robots are back on the new router. Robots that never left must not be reported
+    offline: the API holds them while it has no router (``router_connected`` false) and counts from
+    the link's return. The robots are back within 2 s of the router's port opening (the clients retry
+    every 0.5 s; Zenoh's default, 1, 3 and 7 s after the drop, brought them back only at 7 s)."""
     router, endpoint = start_router(service_children, tmp_path, free_port)
     api, url = start_api(service_children, tmp_path, endpoint)
     robots = [robot_child(tmp_path, endpoint, f"fl{i}", 3, 10.0, seed=i, stay=True).start() for i in range(3)]
     service_children.extend(robots)
     _wait(lambda: all(_online(url).get(f"fl{i}") for i in range(3)), 20, "robots online")
-    router.proc.send_signal(signal.SIGKILL)
-    router.proc.wait(10)
-    # at once: the clients retry about 1, 3 and 7 s after the drop, so a router that is not back
-    # for the first retry leaves the tokens away for 3 s, past the API's 1.5 s debounce
-    router2 = router_child(tmp_path, free_port).start()
-    service_children.append(router2)
-    router2.wait_tcp(free_port)
-    seen_offline = set()
-    deadline = time.monotonic() + 10.0
-    while time.monotonic() < deadline:
-        seen_offline |= {r for r, online in _online(url).items() if not online}
-        time.sleep(0.1)
-    assert all(_online(url).values())
+    tokens_back_s: dict[str, float] = {}
+    with zenoh.open(client_config(endpoint)) as session:
+        def on_token(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.PUT and killed_s is not None:
+                tokens_back_s.setdefault(keys.parse_robot_key(str(sample.key_expr))[0], time.monotonic())
+
+        killed_s = None
+        watcher = session.liveliness().declare_subscriber(keys.ALIVE_WILDCARD, on_token, history=True)
+        router.proc.send_signal(signal.SIGKILL)
+        router.proc.wait(10)
+        killed_s = time.monotonic()
+        seen_offline, connected_seen = set(), set()
+
+        def look() -> None:
+            reply = _reply(url)
+            seen_offline.update(r["robot_id"] for r in reply["robots"] if not r["online"])
+            connected_seen.add(reply["router_connected"])
+
+        while time.monotonic() < killed_s + ROUTER_AWAY_S:
+            look()
+            time.sleep(0.1)
+        router2 = router_child(tmp_path, free_port).start()
+        service_children.append(router2)
+        router2.wait_tcp(free_port)
+        port_open_s = time.monotonic()
+        deadline = port_open_s + 10.0
+        while time.monotonic() < deadline:
+            look()
+            time.sleep(0.1)
+        watcher.undeclare()
+    assert all(_online(url).values()) and _reply(url)["router_connected"]
     assert not seen_offline, f"robots flapped offline while only the API's link was down: {sorted(seen_offline)}"
+    assert connected_seen == {False, True}
+    assert sorted(tokens_back_s) == ["fl0", "fl1", "fl2"]
+    assert max(tokens_back_s.values()) - port_open_s < 2.0, tokens_back_s

@@ -53,3 +53,48 @@ def test_view_places_the_odom_pose_in_the_map_frame():
     assert math.isclose(view.map_pose.y_m, 7.0, abs_tol=1e-12)
     assert math.isclose(view.map_pose.yaw_rad, math.pi / 2, abs_tol=1e-12)
     assert math.isclose(view.last_seen_s_ago, 0.25)
+
+
+def _fleet_with_link(debounce_s: float = 1.5) -> FleetRegistry:
+    reg = FleetRegistry(offline_debounce_s=debounce_s)
+    reg.router_transport("router-a", opened=True, now_s=0.0)
+    return reg
+
+
+def test_tokens_that_went_with_the_apis_link_hold_through_the_outage_and_count_from_its_end():
+    """A router restart: the API loses its link at 10 s (Zenoh deletes every token, here just before it
+    reports the transport closed), the router is back at 14 s. r1 reconnects 0.4 s after the API, r2
+    never does: it is offline 1.5 s after the link's return, not 1.5 s after its token went."""
+    reg = _fleet_with_link()
+    for robot in ("r1", "r2"):
+        reg.token_put(robot, now_s=1.0)
+    reg.token_delete("r1", now_s=9.99)
+    reg.token_delete("r2", now_s=9.99)
+    reg.router_transport("router-a", opened=False, now_s=10.0)
+    assert not reg.router_connected
+    assert [online for _, online in reg.snapshot(now_s=13.9)] == [True, True]  # what they were
+    reg.router_transport("router-a", opened=True, now_s=14.0)
+    assert reg.router_connected
+    reg.token_put("r1", now_s=14.4)
+    assert [online for _, online in reg.snapshot(now_s=15.4)] == [True, True]
+    assert [online for _, online in reg.snapshot(now_s=15.6)] == [True, False]
+
+
+def test_a_robot_offline_before_the_outage_stays_offline_through_it():
+    reg = _fleet_with_link()
+    reg.token_put("r1", now_s=1.0)
+    reg.token_delete("r1", now_s=2.0)
+    reg.router_transport("router-a", opened=False, now_s=10.0)
+    assert reg.get("r1", now_s=11.0)[1] is False
+    reg.router_transport("router-a", opened=True, now_s=14.0)
+    assert reg.get("r1", now_s=14.1)[1] is False
+
+
+def test_the_link_is_down_only_without_any_router():
+    reg = _fleet_with_link()
+    reg.router_transport("router-b", opened=True, now_s=1.0)
+    reg.token_put("r1", now_s=1.0)
+    reg.router_transport("router-a", opened=False, now_s=5.0)
+    reg.token_delete("r1", now_s=5.0)  # the robot's own router was router-a
+    assert reg.router_connected
+    assert reg.get("r1", now_s=6.6)[1] is False

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from services.zenoh_config import client_config, router_config
+from services.zenoh_config import RECONNECT_RETRY, client_config, router_config
 
 DOCKER_ZENOH = Path(__file__).resolve().parents[2] / "docker" / "zenoh"
 
@@ -28,3 +28,14 @@ def test_shared_memory_and_multicast_scouting_are_off(config):
     built = config()
     assert json.loads(built.get_json("transport/shared_memory/enabled")) is False
     assert json.loads(built.get_json("scouting/multicast/enabled")) is False
+
+
+@pytest.mark.parametrize("config", [
+    pytest.param(client_config, id="client"),
+    pytest.param(lambda: zenoh.Config.from_file(str(DOCKER_ZENOH / "client.json5")), id="compose-client"),
+])
+def test_clients_retry_their_router_at_least_twice_a_second(config):
+    """Zenoh's default retries 1, 3 and 7 s after a router went, so a router back in 1.2 s had every
+    liveliness token away for 3 s, past the API's offline debounce (timed in test_faults.py)."""
+    retry = json.loads(config().get_json("connect/retry"))
+    assert {k: retry[k] for k in RECONNECT_RETRY} == RECONNECT_RETRY

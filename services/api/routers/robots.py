@@ -18,7 +18,8 @@ router = APIRouter(prefix="/v1/robots", tags=["robots"])
 def list_robots(link: Link = Depends(get_link)) -> RobotsReply:
     now = time.monotonic()
     views = [robot_view(rec, online, now) for rec, online in link.registry.snapshot(now)]
-    return RobotsReply(robots=views, online=sum(v.online for v in views), total=len(views))
+    return RobotsReply(robots=views, online=sum(v.online for v in views), total=len(views),
+                       router_connected=link.registry.router_connected)
 
 
 @router.get("/{robot_id}", response_model=RobotView, summary="One robot", responses=error_responses(404, 422))

@@ -227,9 +227,10 @@ def add_zenoh_args(parser: argparse.ArgumentParser, role: str) -> None:
 
 
 def init_zenoh_log(default_level: str) -> None:
-    """Start Zenoh's log (stderr) with the filter of ``RUST_LOG`` (``default_level`` when unset), but
-    with `CONFIG_LOG_TARGET` capped at info: with ``RUST_LOG=debug`` a client's `zenoh.open` logged
-    its Config, the password of ``--zenoh-credentials`` in clear, into any log collector.
+    """Start Zenoh's log (on stdout, the only writer zenoh-python has) with the filter of ``RUST_LOG``
+    (``default_level`` when unset), but with `CONFIG_LOG_TARGET` capped at info: with
+    ``RUST_LOG=debug`` a client's `zenoh.open` logged its Config, the password of
+    ``--zenoh-credentials`` in clear, into any log collector.
 
     Zenoh reads ``RUST_LOG`` itself before its fallback, so the variable is hidden from it for the
     call (and put back: children and later readers see it unchanged)."""

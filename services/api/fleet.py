@@ -127,14 +127,15 @@ class FleetRegistry:
             return True
         if rec.gone_since_s is None:
             return False
-        with_link_since = self._link_down_since_s
-        if with_link_since is None and self._last_outage_s is not None:
-            with_link_since, back_s = self._last_outage_s
-        else:
-            back_s = None
-        if with_link_since is None or rec.gone_since_s < with_link_since - self.offline_debounce_s:
+        down_s, back_s = self._link_down_since_s, None
+        if down_s is None and self._last_outage_s is not None:
+            down_s, back_s = self._last_outage_s
+        went_with_link = down_s is not None and rec.gone_since_s >= down_s - self.offline_debounce_s
+        if not went_with_link:
             return now_s - rec.gone_since_s < self.offline_debounce_s
-        return back_s is None or now_s - max(rec.gone_since_s, back_s) < self.offline_debounce_s
+        if back_s is None:
+            return True  # the API has no router: what it was when the link dropped
+        return now_s - max(rec.gone_since_s, back_s) < self.offline_debounce_s
 
     def snapshot(self, now_s: float) -> list[tuple[RobotRecord, bool]]:
         """Copies of every record with its online flag, sorted by robot id."""

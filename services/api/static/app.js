@@ -444,6 +444,7 @@ async function loadMap() {
 
 async function loadRobots() {
   const reply = await getJSON("/v1/robots");
+  $("robots-unseen").hidden = reply.router_connected !== false;  // online is then what it was before
   for (const r of reply.robots) {
     const entry = state.robots.get(r.robot_id) || {};
     entry.online = r.online;

@@ -6,17 +6,39 @@ published protocol while fitting 3-4x faster on two shared cores, needs no featu
 takes the NaN a window gives for an undefined feature (``cr_straight`` in a turning window).
 
 On BorealTC, wheel service only, every 1.7 s window classified from its own 11 samples (6.5 Hz),
-features of ``features.py``: 90.7 % per window under the published protocol (95.0 % per 5 s
-partition), 73.6 % per window grouped by run (78.5 % per partition); seed 0, seeds 1 and 2 give
-91.0 / 90.3 % published and 75.5 / 72.8 % grouped. The authors' 93.96 % uses the IMU as well.
+features of ``features.py``, seeds 0, 1, 2: 91.32, 91.36, 90.86 % per window under the published
+protocol (94.53, 94.95, 94.88 % per 5 s partition), 75.50, 76.35, 74.40 % per window grouped by run
+(77.82, 78.95, 78.32 % per partition). The authors' 93.96 % uses the IMU as well.
 
-More data from another day helps where more windows of the same runs did not: training each fold
-also on the MIXED run's labelled stretches (2,902 windows: 1,620 ASPHALT, 1,089 SNOW, 193
-FLOORING; a separate recording, no 20-sample stretch in common with any test run but standstill)
-gives 91.8 % published (seeds 0, 1, 2: 91.79, 91.60, 91.49 against 90.67, 91.00, 90.30; ASPHALT
-recall 79 -> 86 %) on the same test windows, and nothing grouped by run on average (74.30, 74.59,
-72.83 against 73.62, 75.52, 72.79 %; more ASPHALT pulls new days' ICE towards it, ICE recall
-64 -> 54 %). Both are reported, the ``_with_stretches`` variants beside the protocols as published.
+Training set (since 2026-12-24): each fold trains on every window start inside its training
+partitions (about 25,000 rows, a one-sample stride), not only on the protocol's class-balanced
+windows placed in them (about 9,400), and the forest's probabilities are divided by the training
+class frequencies (``_fit_predict``'s ``equal_priors``). Against the placed windows, seeds 0, 1, 2:
+published 90.67, 91.00, 90.30 %, grouped 73.62, 75.52, 72.79 % per window; per partition it is
+lower, 95.02 -> 94.53 % published and 78.53 -> 77.82 % grouped at seed 0 (ASPHALT recall per window
+79 -> 86 %, SNOW 87 -> 81 %). Every start without the correction: 89.79, 89.89, 89.26 %. It costs
+1.75x the CPU (6 min 41 s for the whole evaluation on a 2-core AMD EPYC, against 3 min 46 s).
+
+More data from another day helps too: training each fold also on the MIXED run's labelled stretches
+(2,902 windows: 1,620 ASPHALT, 1,089 SNOW, 193 FLOORING; a separate recording, no 20-sample stretch
+in common with any test run but standstill; their share is divided out with the rest) gives
+91.98, 91.70, 91.69 % published and 77.12, 77.99, 77.09 % grouped on the same test windows (with
+the placed windows: 91.79, 91.60, 91.49 and 74.30, 74.59, 72.83 %). Both are reported, the
+``_with_stretches`` variants beside the protocols as published.
+
+Measured with this training set at seed 0 and not kept (against 91.32 %): window starts outside
+the test partitions added (their gaps and the dropped tails, 91.38 %, 1.3x the CPU), max_features
+0.25 (91.38 %, 1.9x), the acceleration-conditioned features below (91.33 %). With the placed
+windows, against 90.67 %: per-side quantisation and robust statistics (distinct speed and current
+levels, constant-speed runs, sign reversals of the speed derivative and of current steps, samples
+at 0 A and at the 0.59 A bias, skew, kurtosis, MAD, jerk: 90.72 %); acceleration-conditioned
+features (mean current on steady, accelerating and decelerating samples per side, the intercept
+and slope of current against speed change: 90.72 %); pairwise forests for the most confused pairs,
+applied when the main forest's top two are that pair (90.60 %); per-class log-probability offsets
+fitted by an inner 3-fold over the training partitions (90.86 %); a forest over every 3-sample
+sub-window, its mean log-probability blended in (90.36-90.70 %); an RBF SVM on quantile-scaled
+features (89.07 %, 90.18 % blended). The true class is among the forest's two most probable in
+97.4 % of windows; class offsets tuned on the test folds themselves add at most 0.1 point more.
 
 Everything below this paragraph was measured before the rotor's reflected inertia joined the
 inertial torque (``features.inertia_matrix_kgm2``), against the figures of then (published 90.69 %,
@@ -187,10 +209,20 @@ class PreparedDataset:
         """Each window's terrain as ``str``, the type the classifier is trained and scored with."""
         return self.windows.label.astype(str)
 
-    def training_set(self, index: np.ndarray, *, with_stretches: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """Feature rows and labels of windows ``index``, then every stretch window with ``with_stretches``:
-        one place builds what the protocol folds and the row-labelled runs' classifier train on."""
-        x, y = self.window_matrix(index), self.windows.label[index].astype(str)
+    def training_set(self, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Feature rows and labels of windows ``index``: what the row-labelled runs' classifier trains on."""
+        return self.window_matrix(index), self.windows.label[index].astype(str)
+
+    def partition_training_set(
+        self, partitions: np.ndarray, *, with_stretches: bool = False
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Every 1.7 s window start inside each of ``partitions`` (a one-sample stride, not the
+        protocol's class-balanced placement) with its partition's terrain, then every stretch window
+        with ``with_stretches``: what a protocol fold trains on. Its classes are unbalanced (a terrain
+        with more partitions gives more windows), so ``_fit_predict(..., equal_priors=True)`` divides
+        the training class frequencies back out of the forest's probabilities."""
+        x = self.partition_window_matrix(partitions)
+        y = np.repeat(self.partitions.label[partitions].astype(str), self.windows_per_partition)
         if with_stretches:
             return np.vstack([x, self.stretch_features]), np.concatenate([y, self.stretch_labels])
         return x, y
@@ -259,14 +291,26 @@ def prepare(dataset: Dataset, mapping: DatasetMapping, profile: RobotProfile) ->
 
 
 def _fit_predict(
-    x_train: np.ndarray, y_train: np.ndarray, seed: int, *x_tests: np.ndarray
+    x_train: np.ndarray, y_train: np.ndarray, seed: int, *x_tests: np.ndarray, equal_priors: bool = False
 ) -> tuple[np.ndarray, list[np.ndarray]]:
     """The classes of the classifier fitted on ``(x_train, y_train)`` and its class probabilities of
     each of ``x_tests``. One function for the protocol folds and the row-labelled runs, so both fit
-    and predict alike: on one thread (BLAS and OpenMP pools too), as the README's CPU times were taken."""
+    and predict alike: on one thread (BLAS and OpenMP pools too), as the README's CPU times were taken.
+
+    With ``equal_priors`` each class's probability is divided by its frequency in ``y_train`` and each
+    row normalised again (Bayes' rule back to equal class priors): the protocol's test windows are
+    class-balanced, a training set of every window start is not. Fully grown trees have pure leaves,
+    so class weights in the fit do not rebalance them (89.6 %); this correction of the averaged votes
+    does."""
     with threadpool_limits(1):
         model = make_classifier(seed).fit(x_train, y_train)
-        return np.asarray(model.classes_), [model.predict_proba(x) for x in x_tests]
+        classes = np.asarray(model.classes_)
+        probas = [model.predict_proba(x) for x in x_tests]
+    if equal_priors:
+        prior = np.array([np.mean(y_train == c) for c in classes])
+        probas = [p / prior for p in probas]
+        probas = [p / p.sum(axis=1, keepdims=True) for p in probas]
+    return classes, probas
 
 
 def _pooled_metrics(folds: list[tuple[np.ndarray, np.ndarray]], labels: list[str]) -> tuple[dict, list[float]]:
@@ -306,11 +350,12 @@ def evaluate_protocol(
     n_per_part = prepared.windows_per_partition
     window_folds, partition_folds, shared_runs = [], [], 0
     for k, (train_parts, test_parts) in enumerate(folds):
-        train, test = fold_windows(prepared.windows, train_parts, test_parts)
+        _, test = fold_windows(prepared.windows, train_parts, test_parts)
         shared_runs += len(set(run_ids[parts.run_index[train_parts]]) & set(run_ids[parts.run_index[test_parts]]))
-        x_train, y_train = prepared.training_set(train, with_stretches=train_on_stretches)
+        x_train, y_train = prepared.partition_training_set(train_parts, with_stretches=train_on_stretches)
         classes, (proba, part_proba) = _fit_predict(
-            x_train, y_train, seed + k, prepared.window_matrix(test), prepared.partition_window_matrix(test_parts)
+            x_train, y_train, seed + k, prepared.window_matrix(test), prepared.partition_window_matrix(test_parts),
+            equal_priors=True,
         )
         window_folds.append((y[test], classes[proba.argmax(axis=1)]))
         part_pred = classes[part_proba.reshape(len(test_parts), n_per_part, -1).mean(axis=1).argmax(axis=1)]

@@ -29,7 +29,8 @@ drives is the skid-steer balance of lateral friction against rolling resistance,
 property. The readings also skip the inertial term, whose speed derivative from 1/127 m/s steps
 is noisy. They raised BorealTC's per-window accuracy from 90.3 % to 90.7 % under the published
 protocol and from 71.8 % to 74.2 % grouped by run, measured before the rotor's inertia joined the
-inertial torque; with it these features give 90.7 % and 73.6 % (``evaluate`` module docstring).
+inertial torque; with it these features give 90.7 % and 73.6 % trained on the protocol's placed
+windows, 91.3 % and 75.5 % on every window start (``evaluate`` module docstring).
 
 Spectral features are band powers of the window's Hann-weighted periodogram up to Nyquist
 (3.25 Hz at 6.5 Hz): the paper's 3 dB cutoffs (0.7 Hz tar road, 4.0 Hz cement) fall at or beyond

@@ -10,7 +10,13 @@ import numpy as np
 import pytest
 
 from rollmap.cli import main
-from services.estimator.dataset.evaluate import PreparedDataset, classification_metrics, evaluate_dataset, prepare
+from services.estimator.dataset.evaluate import (
+    PreparedDataset,
+    _fit_predict,
+    classification_metrics,
+    evaluate_dataset,
+    prepare,
+)
 from services.estimator.dataset.protocol import PARTITION_S, WINDOW_S, partition_runs, place_windows, samples_for
 from services.estimator.dataset.reader import load_dataset, load_mapping_and_profile
 
@@ -31,25 +37,58 @@ def test_metrics_come_from_the_confusion_matrix():
     assert classification_metrics(truth[:0], pred[:0], ["a"])["accuracy"] is None
 
 
-def test_a_partition_sample_is_every_window_inside_it():
-    """Per-partition scoring reads all 22 one-sample-stride 1.7 s windows of the 5 s partition."""
+def _runs_of_known_windows(stretch_features: np.ndarray, stretch_labels: np.ndarray) -> PreparedDataset:
+    """Three runs (100, 70 and 130 samples at 6.5 Hz; A, B, B) whose feature row k of run r is (r, k):
+    the window starting at sample k."""
     period = 1 / 6.5
     window, partition = samples_for(WINDOW_S, period), samples_for(PARTITION_S, period)
     lengths, labels = [100, 70, 130], ["A", "B", "B"]
     parts = partition_runs(lengths, labels, partition)
-    # Feature row k of run r encodes (r, k): the window starting at sample k.
     features = [np.column_stack([np.full(n - window + 1, r), np.arange(n - window + 1)]) for r, n in enumerate(lengths)]
-    prepared = PreparedDataset(
+    return PreparedDataset(
         runs=[], features=features, partitions=parts, windows=place_windows(parts, window),
         labels=["A", "B"], feature_names=["run", "start"], sample_period_s=period,
-        stretch_features=np.empty((0, 2)), stretch_labels=np.empty(0, str), mixed_runs=[], mixed_features=[],
+        stretch_features=stretch_features, stretch_labels=stretch_labels, mixed_runs=[], mixed_features=[],
     )
+
+
+def test_a_partition_sample_is_every_window_inside_it():
+    """Per-partition scoring reads all 22 one-sample-stride 1.7 s windows of the 5 s partition."""
+    prepared = _runs_of_known_windows(np.empty((0, 2)), np.empty(0, str))
+    parts, partition, window = prepared.partitions, prepared.partitions.length, prepared.windows.length
     assert prepared.windows_per_partition == 22
     chosen = np.array([0, 3, len(parts) - 1])
     rows = prepared.partition_window_matrix(chosen).reshape(len(chosen), 22, 2)
     for i, p in enumerate(chosen):
         assert np.all(rows[i, :, 0] == parts.run_index[p])
         assert rows[i, :, 1].tolist() == list(range(parts.start[p], parts.start[p] + partition - window + 1))
+
+
+def test_a_fold_trains_on_every_window_start_of_its_partitions_labelled_by_the_partition():
+    prepared = _runs_of_known_windows(np.full((4, 2), -1.0), np.array(["A"] * 4))
+    chosen = np.array([0, len(prepared.partitions) - 1])
+    x, y = prepared.partition_training_set(chosen)
+    assert np.array_equal(x, prepared.partition_window_matrix(chosen))
+    assert y.tolist() == ["A"] * 22 + ["B"] * 22
+    x, y = prepared.partition_training_set(chosen, with_stretches=True)
+    assert x.shape == (48, 2) and np.all(x[-4:] == -1.0) and y[-4:].tolist() == ["A"] * 4
+
+
+def test_equal_priors_divide_the_training_class_frequencies_out():
+    """Features that say nothing of the class, 9 rows of A to 1 of B: the forest's votes follow the
+    training frequencies (0.9 / 0.1 on average) and call almost every window A; divided by those
+    frequencies (Bayes' rule to equal priors) a large share of the windows goes to B."""
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=(1000, 3))
+    y = np.array(["A"] * 900 + ["B"] * 100)
+    x_test = rng.normal(size=(400, 3))
+    classes, (raw,) = _fit_predict(x, y, 0, x_test)
+    _, (corrected,) = _fit_predict(x, y, 0, x_test, equal_priors=True)
+    assert classes.tolist() == ["A", "B"]
+    assert raw.mean(axis=0) == pytest.approx([0.9, 0.1], abs=0.03)
+    expected = raw / [0.9, 0.1]
+    assert np.allclose(corrected, expected / expected.sum(axis=1, keepdims=True))
+    assert np.mean(raw.argmax(axis=1) == 1) < 0.05 and 0.25 < np.mean(corrected.argmax(axis=1) == 1) < 0.75
 
 
 def test_stretch_windows_train_only_on_terrains_that_runs_have(tmp_path):

@@ -161,13 +161,16 @@ class Child:
               failure: Callable[[], str]) -> bool:
         """Poll ``ready`` every ``every_s``: True once it holds (checked before whether the child still
         runs, so a child that logged its line and exited counts), False as soon as ``abort`` is set (a
-        stop asked for while the fleet still starts need not wait for every part to be ready), and
-        `ChildFailed` with ``failure()`` and the log tail once the child exits or ``timeout_s`` passes."""
+        stop asked for while the fleet still starts need not wait for every part to be ready; checked
+        before whether the child runs, as the same stop may have ended it), and `ChildFailed` with
+        ``failure()`` and the log tail once the child exits or ``timeout_s`` passes."""
         abort = abort or threading.Event()
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if ready():
                 return True
+            if abort.is_set():
+                return False
             self._check_running()
             if abort.wait(every_s):
                 return False

@@ -294,7 +294,7 @@ class _Opening:
     def __init__(self, config: zenoh.Config):
         self.done = threading.Event()
         self.session: zenoh.Session | None = None
-        self.error: Exception | None = None
+        self.error: BaseException | None = None
         self._lock = threading.Lock()
         self._abandoned = False
         threading.Thread(target=self._open, args=(config,), name="zenoh-open", daemon=True).start()
@@ -304,7 +304,7 @@ class _Opening:
 
         try:
             session = zenoh.open(config)
-        except Exception as exc:  # re-raised in the caller's thread
+        except BaseException as exc:  # re-raised in the caller's thread (a Rust panic too: not an Exception)
             self.error = exc
             self.done.set()
             return
@@ -409,6 +409,8 @@ def open_session(config: zenoh.Config, stop: threading.Event) -> zenoh.Session:
     soon as the router is back with the new users, with no second restart of every service, and a
     credential that is really wrong is named in the log within `REFUSAL_CHECK_S`.
     """
+    import zenoh
+
     opening = _Opening(config)
     finished = threading.Event()
     threading.Thread(target=_watch_for_refusal, args=(config, finished), name="zenoh-refusal", daemon=True).start()
@@ -422,7 +424,9 @@ def open_session(config: zenoh.Config, stop: threading.Event) -> zenoh.Session:
                 log.info("waiting for the router at %s", _router_endpoints(config))
     finally:
         finished.set()
-    if opening.error is not None:
+    if isinstance(opening.error, zenoh.ZError):
         raise SessionOpenError(f"Zenoh cannot open the session: {zenoh_error_text(opening.error, in_file=False)}") \
             from opening.error
+    if opening.error is not None:
+        raise opening.error
     return opening.session

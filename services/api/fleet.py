@@ -40,6 +40,7 @@ class RobotRecord:
     robot_id: str
     token_alive: bool = False
     gone_since_s: float | None = None
+    """When its token went, or the API's link came back if it went with the link."""
     first_seen_s: float | None = None
     last_seen_s: float | None = None
     pose: Pose | None = None
@@ -58,8 +59,6 @@ class FleetRegistry:
     rejected: int = 0
     _link_down_since_s: float | None = None
     """Since when the API has had no router (None: it has one, as when its session opened)."""
-    _last_outage_s: tuple[float, float] | None = None
-    """When the API's last outage began and ended."""
     _routers: set[str] = field(default_factory=set)
     """The routers the API's session has a transport to (their Zenoh ids)."""
 
@@ -108,7 +107,9 @@ class FleetRegistry:
             if opened:
                 self._routers.add(router_zid)
                 if self._link_down_since_s is not None:
-                    self._last_outage_s = (self._link_down_since_s, now_s)
+                    for rec in self._robots.values():  # gone with the link: counted from its return
+                        if self._went_with_link(rec):
+                            rec.gone_since_s = max(rec.gone_since_s, now_s)
                     self._link_down_since_s = None
             else:
                 self._routers.discard(router_zid)
@@ -119,23 +120,21 @@ class FleetRegistry:
     def router_connected(self) -> bool:
         return self._link_down_since_s is None
 
+    def _went_with_link(self, rec: RobotRecord) -> bool:
+        """Its token is away, and went while the API had no router or was still within its debounce
+        when the link dropped (Zenoh may report the deletion just before the transport's close)."""
+        down_s = self._link_down_since_s
+        return (not rec.token_alive and rec.gone_since_s is not None and down_s is not None
+                and rec.gone_since_s >= down_s - self.offline_debounce_s)
+
     def is_online(self, rec: RobotRecord, now_s: float) -> bool:
         """Its token is there, or went less than ``offline_debounce_s`` ago, not counting the time the
-        API had no router: a token still within its debounce when the link dropped (or deleted with
-        the link, whichever Zenoh reports first) holds through the outage and counts from its end."""
-        if rec.token_alive:
+        API had no router: one that went with the link holds through the outage (what it was when the
+        link dropped), and its time gone starts again at the link's return (`router_transport`), when
+        the robots reconnect too. A second outage before then holds it again."""
+        if rec.token_alive or self._went_with_link(rec):
             return True
-        if rec.gone_since_s is None:
-            return False
-        down_s, back_s = self._link_down_since_s, None
-        if down_s is None and self._last_outage_s is not None:
-            down_s, back_s = self._last_outage_s
-        went_with_link = down_s is not None and rec.gone_since_s >= down_s - self.offline_debounce_s
-        if not went_with_link:
-            return now_s - rec.gone_since_s < self.offline_debounce_s
-        if back_s is None:
-            return True  # the API has no router: what it was when the link dropped
-        return now_s - max(rec.gone_since_s, back_s) < self.offline_debounce_s
+        return rec.gone_since_s is not None and now_s - rec.gone_since_s < self.offline_debounce_s
 
     def snapshot(self, now_s: float) -> list[tuple[RobotRecord, bool]]:
         """Copies of every record with its online flag, sorted by robot id."""

@@ -45,8 +45,9 @@ class RobotsReply(BaseModel):
     online: int
     total: int
     router_connected: bool = Field(
-        description="Whether the API has a link to a router; while it has none, each robot's `online` is "
-                    "what it was when the link dropped (`services.api.fleet`)")
+        description="False from when the API's session lost its last router transport until one opened "
+                    "again; meanwhile each robot's `online` is what it was when the link dropped "
+                    "(`services.api.fleet`)")
 
 
 def map_pose(pose: Pose | None) -> MapPose | None:

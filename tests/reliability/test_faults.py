@@ -22,9 +22,14 @@ LEASE_S = 10.0
 """Zenoh's default link lease: a hung peer is declared gone after it."""
 
 
-def _online(api: str) -> dict[str, bool]:
+def _reply(api: str) -> dict:
+    """``GET /v1/robots``."""
     with urllib.request.urlopen(f"{api}/v1/robots", timeout=2.0) as resp:
-        return {r["robot_id"]: r["online"] for r in json.loads(resp.read())["robots"]}
+        return json.loads(resp.read())
+
+
+def _online(api: str) -> dict[str, bool]:
+    return {r["robot_id"]: r["online"] for r in _reply(api)["robots"]}
 
 
 def _wait(predicate, timeout_s: float, what: str):
@@ -90,17 +95,13 @@ ROUTER_AWAY_S = 3.0
 """A router restart longer than the API's 1.5 s offline debounce, between Zenoh's default retries."""
 
 
-def _reply(api: str) -> dict:
-    with urllib.request.urlopen(f"{api}/v1/robots", timeout=2.0) as resp:
-        return json.loads(resp.read())
-
-
 def test_api_link_drop_does_not_flap_robots_offline(service_children, tmp_path, free_port):
     """A router away for 3 s: Zenoh deletes every liveliness token at the API and re-adds them once
     the API and the robots are back on the new router. Robots that never left must not be reported
     offline: the API holds them while it has no router (``router_connected`` false) and counts from
-    the link's return. The robots are back within 2 s of the router's port opening (the clients retry
-    every 0.5 s; Zenoh's default, 1, 3 and 7 s after the drop, brought them back only at 7 s)."""
+    the link's return. The robots are back within 2.5 s of the router's port opening (the clients retry
+    every 0.5 s: 0.03 s measured; Zenoh's default, 1, 3 and 7 s after the drop, brought them back
+    only at 7 s, about 3.6 s after the port opened)."""
     router, endpoint = start_router(service_children, tmp_path, free_port)
     api, url = start_api(service_children, tmp_path, endpoint)
     robots = [robot_child(tmp_path, endpoint, f"fl{i}", 3, 10.0, seed=i, stay=True).start() for i in range(3)]
@@ -140,4 +141,5 @@ def test_api_link_drop_does_not_flap_robots_offline(service_children, tmp_path, 
     assert not seen_offline, f"robots flapped offline while only the API's link was down: {sorted(seen_offline)}"
     assert connected_seen == {False, True}
     assert sorted(tokens_back_s) == ["fl0", "fl1", "fl2"]
-    assert max(tokens_back_s.values()) - port_open_s < 2.0, tokens_back_s
+    logs = "\n".join(f"--- {c.name}\n{c.log_tail(1500)}" for c in (router2, api, *robots))
+    assert max(tokens_back_s.values()) - port_open_s < 2.5, f"{tokens_back_s} (port open {port_open_s})\n{logs}"

@@ -55,7 +55,7 @@ def test_resends_read_ids_and_only_the_payloads_they_send(tmp_path):
     assert ids == [e.row_id for e in box.pending(4)]
     assert box.ids_after(ids[-1], 100) == [e.row_id for e in box.pending()[4:]]
     box.ack("run", 1)
-    assert box.payloads([ids[3], ids[0], ids[2]]) == [b"obs-2", b"obs-3"]  # oldest first, seq 0 acknowledged
+    assert box.payloads([ids[3], ids[0], ids[2]]) == [b"obs-2", b"obs-3"]  # oldest first, seqs 0-1 acknowledged
     box.close()
 
 

@@ -98,3 +98,21 @@ def test_the_link_is_down_only_without_any_router():
     reg.token_delete("r1", now_s=5.0)  # the robot's own router was router-a
     assert reg.router_connected
     assert reg.get("r1", now_s=6.6)[1] is False
+
+
+def test_a_second_outage_before_the_tokens_are_back_holds_them_again():
+    """A router crash-looping: down at 10 s, back at 14 s, down again at 14.2 s before any robot is
+    back, back for good at 20 s. r1 reconnects at 20.3 s; r2 died meanwhile and is offline 1.5 s
+    after the last return."""
+    reg = _fleet_with_link()
+    for robot in ("r1", "r2"):
+        reg.token_put(robot, now_s=1.0)
+        reg.token_delete(robot, now_s=9.99)
+    reg.router_transport("router-a", opened=False, now_s=10.0)
+    reg.router_transport("router-a", opened=True, now_s=14.0)
+    reg.router_transport("router-a", opened=False, now_s=14.2)
+    assert [online for _, online in reg.snapshot(now_s=19.0)] == [True, True]
+    reg.router_transport("router-a", opened=True, now_s=20.0)
+    reg.token_put("r1", now_s=20.3)
+    assert [online for _, online in reg.snapshot(now_s=21.4)] == [True, True]
+    assert [online for _, online in reg.snapshot(now_s=21.6)] == [True, False]

@@ -5,8 +5,9 @@ file and the reason, exit 2, no traceback, and nothing started or written.
   by ``$ROLLMAP_ZENOH_CONFIG``), and a ``--connect``/``--listen`` endpoint Zenoh cannot parse, for
   ``rollmap mapper``, ``api``, ``robot`` and ``router``: they ended in a Python traceback with
   Zenoh's multi-line parser text and the Rust source line that raised it (the router: on stdout).
-- A config that parses but that ``zenoh.open`` refuses (a peer's listen port in use) is one error line
-  and exit 2 in the mapper, the API and the robot, not a traceback.
+- A config that parses but that ``zenoh.open`` refuses (a peer's listen port in use) is one line on
+  stderr and exit 2 in the mapper, the API and the robot, not a traceback (Zenoh's own log, on
+  stdout, may add its own line).
 - ``rollmap robot``, ``sim`` and ``paper`` print their errors on stderr, as every other command does,
   not on stdout, where a caller reading the command's output took them for it.
 - ``rollmap up --library`` builds the robots' classifier from the library before it starts anything,

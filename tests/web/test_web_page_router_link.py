@@ -10,35 +10,13 @@ from __future__ import annotations
 
 import signal
 
-import pytest
 import zenoh
 
-from rollmap.supervisor import Child, free_tcp_port, rollmap_command, wait_until
+from rollmap.supervisor import Child, rollmap_command, wait_until
 from schemas import keys
 from services.zenoh_config import client_config
 
 ROBOT = "w9"
-
-
-@pytest.fixture
-def router_stack(tmp_path):
-    """(router child, its port, API URL) of a router, mapper and API; stopped afterwards."""
-    port = free_tcp_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    children = [Child("router", rollmap_command("router", "--listen", endpoint), tmp_path / "router.log").start()]
-    try:
-        children[0].wait_tcp(port)
-        children.append(Child("mapper", rollmap_command("mapper", "--connect", endpoint, "--db",
-                                                        str(tmp_path / "map.sqlite")), tmp_path / "mapper.log").start())
-        api_port = free_tcp_port()
-        children.append(Child("api", rollmap_command("api", "--connect", endpoint, "--port", str(api_port)),
-                              tmp_path / "api.log").start())
-        url = f"http://127.0.0.1:{api_port}"
-        children[-1].wait_http_ok(f"{url}/readyz")
-        yield children, port, url
-    finally:
-        for child in reversed(children):
-            child.stop(timeout_s=10.0)
 
 
 def _note_shown(driver) -> bool:
@@ -50,8 +28,8 @@ def _robots_online(driver) -> int:
 
 
 def test_the_page_says_when_the_api_has_no_router(router_stack, chromium, tmp_path):
-    children, port, url = router_stack
-    endpoint = f"tcp/127.0.0.1:{port}"
+    children, endpoint, url = router_stack
+    port = int(endpoint.rsplit(":", 1)[1])
     with zenoh.open(client_config(endpoint)) as session:
         token = session.liveliness().declare_token(keys.alive_key(ROBOT))
         driver = chromium

@@ -17,7 +17,7 @@ class frequencies (``_fit_predict``'s ``equal_priors``). Against the placed wind
 published 90.67, 91.00, 90.30 %, grouped 73.62, 75.52, 72.79 % per window; per partition it is
 lower, 95.02 -> 94.53 % published and 78.53 -> 77.82 % grouped at seed 0 (ASPHALT recall per window
 79 -> 86 %, SNOW 87 -> 81 %). Every start without the correction: 89.79, 89.89, 89.26 %. It costs
-1.75x the CPU (6 min 41 s for the whole evaluation on a 2-core AMD EPYC, against 3 min 46 s).
+1.8x the CPU (6 min 41 s for the whole evaluation on a 2-core AMD EPYC, against 3 min 46 s).
 
 More data from another day helps too: training each fold also on the MIXED run's labelled stretches
 (2,902 windows: 1,620 ASPHALT, 1,089 SNOW, 193 FLOORING; a separate recording, no 20-sample stretch

@@ -139,18 +139,18 @@ class Child:
 
     def wait_http_ok(self, url: str, timeout_s: float = 30.0, abort: threading.Event | None = None) -> bool:
         """Until GET url answers 200 (True) or ``abort`` is set (False)."""
-        last = [""]
+        last = ""
 
         def answers_ok() -> bool:
+            nonlocal last
             try:
                 with urllib.request.urlopen(url, timeout=2.0) as resp:
                     return resp.status == 200
             except (urllib.error.URLError, OSError) as exc:
-                last[0] = str(exc)
+                last = str(exc)
                 return False
 
-        return self._wait(answers_ok, 0.2, timeout_s, abort,
-                          lambda: f"{url} not ready after {timeout_s:g} s ({last[0]})")
+        return self._wait(answers_ok, 0.2, timeout_s, abort, lambda: f"{url} not ready after {timeout_s:g} s ({last})")
 
     def wait_log(self, text: str, timeout_s: float = 20.0, abort: threading.Event | None = None) -> bool:
         """Until ``text`` appears in the child's log (True) or ``abort`` is set (False)."""

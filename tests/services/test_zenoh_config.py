@@ -13,13 +13,19 @@ from services.zenoh_config import RECONNECT_RETRY, client_config, router_config
 DOCKER_ZENOH = Path(__file__).resolve().parents[2] / "docker" / "zenoh"
 
 
+CLIENT_CONFIGS = [
+    pytest.param(client_config, id="client"),
+    pytest.param(lambda: zenoh.Config.from_file(str(DOCKER_ZENOH / "client.json5")), id="compose-client"),
+]
+"""Every client config rollmap builds or ships."""
+
+
 @pytest.mark.parametrize(
     "config",
     [
         pytest.param(router_config, id="router"),
-        pytest.param(client_config, id="client"),
         pytest.param(lambda: zenoh.Config.from_file(str(DOCKER_ZENOH / "router.json5")), id="compose-router"),
-        pytest.param(lambda: zenoh.Config.from_file(str(DOCKER_ZENOH / "client.json5")), id="compose-client"),
+        *CLIENT_CONFIGS,
     ],
 )
 def test_shared_memory_and_multicast_scouting_are_off(config):
@@ -30,10 +36,7 @@ def test_shared_memory_and_multicast_scouting_are_off(config):
     assert json.loads(built.get_json("scouting/multicast/enabled")) is False
 
 
-@pytest.mark.parametrize("config", [
-    pytest.param(client_config, id="client"),
-    pytest.param(lambda: zenoh.Config.from_file(str(DOCKER_ZENOH / "client.json5")), id="compose-client"),
-])
+@pytest.mark.parametrize("config", CLIENT_CONFIGS)
 def test_clients_retry_their_router_at_least_twice_a_second(config):
     """Zenoh's default retries 1, 3 and 7 s after a router went, so a router back in 1.2 s had every
     liveliness token away for 3 s, past the API's offline debounce (timed in test_faults.py)."""

@@ -96,6 +96,8 @@ class Child:
     _interrupted: bool = field(default=False, repr=False)
     killed: bool = False
     """Whether stopping it took SIGKILL (so it closed neither its session nor its files)."""
+    started_at: float = 0.0
+    """``time.monotonic()`` when it was last started."""
 
     def start(self) -> "Child":
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -109,7 +111,16 @@ class Child:
             self.argv, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             env=env, start_new_session=True,  # a terminal's Ctrl-C reaches only the supervisor
         )
+        self.started_at = time.monotonic()
         return self
+
+    def restart(self) -> "Child":
+        """Start it again, with the same argv, once it has exited; its log goes on in the same file."""
+        if self.running:
+            raise RuntimeError(f"{self.name} still runs (pid {self.proc.pid}): stop it before starting it again")
+        self._reap()
+        self._interrupted = False
+        return self.start()
 
     @property
     def running(self) -> bool:

@@ -2,7 +2,10 @@
 
 Starts, each as its own process on loopback: the Zenoh router, the mapper (SQLite under
 ``--data-dir``), the HTTP API and N simulated robots, each driving lawnmower lanes over its own
-strip of the world. Prints the API URL once it is ready. Ctrl-C, SIGTERM or the end of
+strip of the world. Prints the API URL once it is ready. Once the fleet is up, a part that exits
+on its own is started again as Compose would (`rollmap.restarts`): the router, the mapper and the
+API whatever their exit, a robot only after a failure; one that keeps exiting soon after each start
+is given up on, which for a service stops the fleet with exit 1. Ctrl-C, SIGTERM or the end of
 ``--duration`` stops the robots first (each waits for the mapper to acknowledge its durable
 outbox, ``--data-dir/outbox/ID.sqlite``, until the 10 s stop timeout), then the API, the mapper
 and the router, each with a timeout; the map stays in ``--data-dir`` for the next run.
@@ -111,6 +114,34 @@ def _robots(children: dict) -> list:
     return [c for name, c in children.items() if name not in SERVICES]
 
 
+def wants_restart(name: str, exit_code: int) -> bool:
+    """Compose's restart policies (`rollmap.restarts`): a service runs again whatever its exit, a
+    robot only after a failure, and not after an exit on its configuration, which another start
+    would repeat; a robot that finished its mission (0) stays down."""
+    return name in SERVICES or exit_code not in (0, ROBOT_CONFIG_ERROR)
+
+
+def _report_exit(log, ended, child) -> None:
+    """Log one child's exit (a `rollmap.restarts.Exit`) while the fleet runs; `ChildFailed` for a
+    service given up on, which stops the fleet."""
+    from rollmap.restarts import Backoff
+    from rollmap.supervisor import ChildFailed
+
+    if ended.restart_in_s is not None:
+        log.warning("%s exited with code %s after %.1f s; starting it again in %.1f s. Its log ends:\n%s",
+                    ended.name, ended.code, ended.uptime_s, ended.restart_in_s, child.log_tail(1500))
+    elif ended.gave_up:
+        message = (f"{ended.name} exited {ended.quick_exits} times in a row, each within {Backoff.stable_s:g} s of "
+                   f"its start (last exit code {ended.code}); not starting it again")
+        if ended.name in SERVICES:
+            raise ChildFailed(f"{message}:\n{child.log_tail()}")
+        log.error("%s:\n%s", message, child.log_tail())
+    elif ended.code != 0:
+        log.error("robot %s exited with %s:\n%s", ended.name, ended.code, child.log_tail())
+    else:
+        log.info("robot %s finished its mission", ended.name)
+
+
 def claim_data_dir(data) -> str | None:
     """The error line when ``data`` (a Path) cannot hold this fleet's map and logs, or None.
 
@@ -148,6 +179,7 @@ def run(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
 
+    from rollmap.restarts import Restarter
     from rollmap.supervisor import Child, ChildFailed, stop_together, tcp_port_in_use
     from services.logging_setup import configure_from_args
     from services.signals import stop_on_signals
@@ -187,7 +219,7 @@ def run(args: argparse.Namespace) -> int:
     started = time.monotonic()
     api_url = f"http://127.0.0.1:{args.api_port}"
     status = 0
-    reported: set[str] = set()
+    restarter = Restarter(wants_restart)
     try:
         for name, argv in plan:
             if stop.is_set():
@@ -204,16 +236,8 @@ def run(args: argparse.Namespace) -> int:
         while not stop.is_set():
             if args.duration is not None and time.monotonic() - started >= args.duration:
                 break
-            for name, child in children.items():
-                if child.running or name in reported:
-                    continue
-                if name in SERVICES:
-                    raise ChildFailed(f"{name} exited with {child.proc.returncode}:\n{child.log_tail()}")
-                reported.add(name)
-                if child.proc.returncode != 0:
-                    log.error("robot %s exited with %s:\n%s", name, child.proc.returncode, child.log_tail())
-                else:
-                    log.info("robot %s finished its mission", name)
+            for ended in restarter.check(children, time.monotonic()):
+                _report_exit(log, ended, children[ended.name])
             robots = _robots(children)
             if robots and all(c.proc.poll() == ROBOT_CONFIG_ERROR for c in robots):
                 log.error("every robot exited on its configuration (exit code %d); stopping the fleet",
@@ -230,6 +254,8 @@ def run(args: argparse.Namespace) -> int:
             if name in children:
                 exits[name] = children[name].stop(timeout_s=10.0)
         log.info("stopped: exit codes %s", exits)
+        if restarter.restarts:
+            log.warning("started again while the fleet ran: %s", restarter.restarts)
         killed = [name for name, child in children.items() if child.killed]
         if killed:
             log.error("stopping took SIGKILL for %s (their last writes may be lost)", ", ".join(killed))

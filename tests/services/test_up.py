@@ -11,10 +11,12 @@ from __future__ import annotations
 import json
 import os
 import re
+import signal
 import socket
 import sqlite3
 import subprocess
 import time
+from pathlib import Path
 
 import httpx
 import pytest
@@ -77,6 +79,71 @@ def test_up_five_robots_map_the_default_world(tmp_path):
         assert box.pending_runs() == {}, f"r{k}"
         box.close()
 
+
+
+def _child_pid(parent_pid: int, subcommand: str) -> int:
+    """The pid of ``parent_pid``'s child that runs ``rollmap SUBCOMMAND`` (``python -m rollmap.cli
+    SUBCOMMAND ...``), read from /proc."""
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+            argv = (stat.parent / "cmdline").read_bytes().split(b"\0")
+        except (OSError, IndexError, ValueError):  # a process that ended meanwhile
+            continue
+        if ppid == parent_pid and argv[3:4] == [subcommand.encode()]:
+            return int(stat.parent.name)
+    raise LookupError(f"process {parent_pid} has no 'rollmap {subcommand}' child")
+
+
+def _applied_observations(db: Path) -> int:
+    """Observations the mapper applied to the map in ``db``, over every robot and run."""
+    with sqlite3.connect(db) as conn:
+        return conn.execute("SELECT COALESCE(SUM(observations), 0) FROM progress").fetchone()[0]
+
+
+def test_up_starts_a_killed_router_and_mapper_again_and_loses_no_observation(tmp_path):
+    """SIGKILL the router, then the mapper, of a running `up`: each starts again by itself (Compose's
+    restart policy), the robots reconnect, and they finish with empty outboxes and a map that
+    applied exactly the observations they sent, each once."""
+    api_port, router_port = free_tcp_port(), free_tcp_port()
+    data = tmp_path / "rollmap-data"
+    up = Child(
+        "up",
+        rollmap_command("up", "--robots", "2", "--duration", "70", "--time-scale", str(TIME_SCALE),
+                        "--api-port", str(api_port), "--router-port", str(router_port), "--data-dir", str(data)),
+        tmp_path / "up.log",
+    ).start()
+    url = f"http://127.0.0.1:{api_port}"
+
+    def fleet_connected() -> bool:
+        reply = httpx.get(f"{url}/v1/robots").json()
+        return reply["router_connected"] and reply["online"] == 2
+
+    try:
+        up.wait_log(f"rollmap API: {url}", timeout_s=60)
+        assert wait_until(fleet_connected, timeout_s=30), up.log_tail()
+        os.kill(_child_pid(up.proc.pid, "router"), signal.SIGKILL)
+        up.wait_log("router exited with code -9 after", timeout_s=10)
+        assert wait_until(fleet_connected, timeout_s=20), up.log_tail()
+        assert wait_until(lambda: _applied_observations(data / "map.sqlite") >= 5, timeout_s=30), up.log_tail()
+        applied = _applied_observations(data / "map.sqlite")
+        os.kill(_child_pid(up.proc.pid, "mapper"), signal.SIGKILL)
+        up.wait_log("mapper exited with code -9 after", timeout_s=10)
+        more = wait_until(lambda: _applied_observations(data / "map.sqlite") >= applied + 5, timeout_s=30)
+        assert more, up.log_tail()
+        assert up.proc.wait(timeout=120) == 0, up.log_tail()
+    finally:
+        up.stop(timeout_s=30)
+    log = up.log_tail(100_000)
+    assert "started again while the fleet ran: {'router': 1, 'mapper': 1}" in log, log[-3000:]
+    assert "'router': 0" in log and "'mapper': 0" in log and "'api': 0" in log, log[-2000:]
+    sent = 0
+    for k in (1, 2):
+        robot_log = (data / "logs" / f"r{k}.log").read_text()
+        done = re.search(r"observations sent (\d+), re-sent \d+, 0 pending", robot_log)
+        assert done, robot_log[-2000:]
+        sent += int(done.group(1))
+    assert _applied_observations(data / "map.sqlite") == sent > applied
 
 
 def _up(tmp_path, *argv, env=None, timeout_s=60):

@@ -8,7 +8,6 @@ import pytest
 from services.estimator.dataset.protocol import (
     PARTITION_S,
     WINDOW_S,
-    fold_windows,
     grouped_folds,
     labelled_stretch_windows,
     partition_runs,
@@ -16,6 +15,7 @@ from services.estimator.dataset.protocol import (
     published_folds,
     samples_for,
     window_offsets_per_class,
+    windows_in,
 )
 
 PERIOD_S = 1 / 6.5
@@ -93,7 +93,7 @@ def test_grouped_folds_never_put_a_run_in_train_and_test():
         train_runs = set(RUN_IDS[parts.run_index[train]])
         test_runs = set(RUN_IDS[parts.run_index[test]])
         assert not train_runs & test_runs
-        w_train, w_test = fold_windows(windows, train, test)
+        w_train, w_test = windows_in(windows, train), windows_in(windows, test)
         assert not set(RUN_IDS[windows.run_index[w_train]]) & set(RUN_IDS[windows.run_index[w_test]])
         assert set(parts.label[test]) == set("ABCD")  # every class tested in every fold
         seen_in_test += sorted(test_runs)

@@ -117,13 +117,13 @@ from services.estimator.dataset.protocol import (
     WINDOW_S,
     Partitions,
     Windows,
-    fold_windows,
     grouped_folds,
     labelled_stretch_windows,
     partition_runs,
     place_windows,
     published_folds,
     samples_for,
+    windows_in,
 )
 from services.estimator.dataset.reader import Dataset, DatasetMapping, WheelRun
 from services.estimator.dataset.segment import viterbi_labels
@@ -350,7 +350,7 @@ def evaluate_protocol(
     n_per_part = prepared.windows_per_partition
     window_folds, partition_folds, shared_runs = [], [], 0
     for k, (train_parts, test_parts) in enumerate(folds):
-        _, test = fold_windows(prepared.windows, train_parts, test_parts)
+        test = windows_in(prepared.windows, test_parts)
         shared_runs += len(set(run_ids[parts.run_index[train_parts]]) & set(run_ids[parts.run_index[test_parts]]))
         x_train, y_train = prepared.partition_training_set(train_parts, with_stretches=train_on_stretches)
         classes, (proba, part_proba) = _fit_predict(

@@ -160,9 +160,6 @@ def labelled_stretch_windows(row_labels: np.ndarray, window_samples: int) -> tup
     return keep, labels[keep]
 
 
-def fold_windows(windows: Windows, train_partitions: np.ndarray, test_partitions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Indices of the windows inside the train and the test partitions of one fold."""
-    return (
-        np.flatnonzero(np.isin(windows.partition, train_partitions)),
-        np.flatnonzero(np.isin(windows.partition, test_partitions)),
-    )
+def windows_in(windows: Windows, partitions: np.ndarray) -> np.ndarray:
+    """Indices of the windows inside ``partitions`` (a fold's test partitions, say)."""
+    return np.flatnonzero(np.isin(windows.partition, partitions))

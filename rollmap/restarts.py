@@ -55,6 +55,7 @@ class Exit:
     gave_up: bool = False
     """Whether it exited `Backoff.max_quick_exits` times in a row, each soon after its start."""
     quick_exits: int = 0
+    """Its exits in a row, this one included, that came less than `Backoff.stable_s` after a start."""
 
 
 @dataclass
@@ -70,9 +71,11 @@ class Restarter:
     make_backoff: Callable[[], Backoff] = Backoff
     restarts: dict[str, int] = field(default_factory=dict)
     """Starts again so far, by child name."""
-    _backoff: dict[str, Backoff] = field(default_factory=dict)
-    _due: dict[str, float] = field(default_factory=dict)
-    _done: set[str] = field(default_factory=set)
+    _backoff: dict[str, Backoff] = field(default_factory=dict, init=False, repr=False)
+    _due: dict[str, float] = field(default_factory=dict, init=False, repr=False)
+    """``time.monotonic()`` at which each child waiting to start again is due."""
+    _done: set[str] = field(default_factory=set, init=False, repr=False)
+    """Children reported exited for good."""
 
     def check(self, children: dict[str, Child], now: float) -> list[Exit]:
         """Start the children whose wait ended by ``now`` (``time.monotonic()``), then return every

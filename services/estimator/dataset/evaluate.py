@@ -28,7 +28,14 @@ the placed windows: 91.79, 91.60, 91.49 and 74.30, 74.59, 72.83 %). Both are rep
 
 Measured with this training set at seed 0 and not kept (against 91.32 %): window starts outside
 the test partitions added (their gaps and the dropped tails, 91.38 %, 1.3x the CPU), max_features
-0.25 (91.38 %, 1.9x), the acceleration-conditioned features below (91.33 %). With the placed
+0.25 (91.38 %, 1.9x), the acceleration-conditioned features below (91.33 %). Measured 2026-12-25:
+naive-Bayes log-likelihoods of each sample's quantised levels (currents in 0.13 A steps, speeds in
+1/127 m/s; per side, summed, left-right differences and speed changes), histograms of the training
+partitions with the training rows' features from an inner 3-fold, as forest features: 90.70-91.42 %
+published, but grouped 75.50 -> 68.53 % (they learn which run a tuple came from; alone 83.0 %
+published, 48.9 % grouped); a second forest on 10-sample windows scoring each test window's two
+10-sample sub-windows, blended: 91.38-91.42 %, grouped 75.2-75.4 %, 2.1x the CPU, no more than a
+second 11-sample forest of another seed averaged in (91.28 %). With the placed
 windows, against 90.67 %: per-side quantisation and robust statistics (distinct speed and current
 levels, constant-speed runs, sign reversals of the speed derivative and of current steps, samples
 at 0 A and at the 0.59 A bias, skew, kurtosis, MAD, jerk: 90.72 %); acceleration-conditioned

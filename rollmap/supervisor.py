@@ -96,7 +96,7 @@ class Child:
     _interrupted: bool = field(default=False, repr=False)
     killed: bool = False
     """Whether stopping it took SIGKILL (so it closed neither its session nor its files)."""
-    started_at: float = 0.0
+    started_at_s: float = 0.0
     """``time.monotonic()`` when it was last started."""
 
     def start(self) -> "Child":
@@ -111,7 +111,7 @@ class Child:
             self.argv, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             env=env, start_new_session=True,  # a terminal's Ctrl-C reaches only the supervisor
         )
-        self.started_at = time.monotonic()
+        self.started_at_s = time.monotonic()
         return self
 
     def restart(self) -> "Child":

@@ -121,25 +121,27 @@ def wants_restart(name: str, exit_code: int) -> bool:
     return name in SERVICES or exit_code not in (0, ROBOT_CONFIG_ERROR)
 
 
-def _report_exit(log, ended, child) -> None:
-    """Log one child's exit (a `rollmap.restarts.Exit`) while the fleet runs; `ChildFailed` for a
-    service given up on, which stops the fleet."""
-    from rollmap.restarts import Backoff
-    from rollmap.supervisor import ChildFailed
+def _given_up(ended) -> str:
+    """The line that says a child (a `rollmap.restarts.Exit` with ``gave_up``) is not started again."""
+    return (f"{ended.name} exited {ended.quick_exits} times in a row, each within {ended.stable_s:g} s of its "
+            f"start (last exit code {ended.code}); not starting it again")
 
+
+def _report_exit(log, ended, child) -> bool:
+    """Log one child's exit (a `rollmap.restarts.Exit`) while the fleet runs. False for a service given
+    up on, which is to stop the fleet (every exit of a check is logged first, then the fleet stops)."""
     if ended.restart_in_s is not None:
         log.warning("%s exited with code %s after %.1f s; starting it again in %.1f s. Its log ends:\n%s",
                     ended.name, ended.code, ended.uptime_s, ended.restart_in_s, child.log_tail(1500))
     elif ended.gave_up:
-        message = (f"{ended.name} exited {ended.quick_exits} times in a row, each within {Backoff.stable_s:g} s of "
-                   f"its start (last exit code {ended.code}); not starting it again")
         if ended.name in SERVICES:
-            raise ChildFailed(f"{message}:\n{child.log_tail()}")
-        log.error("%s:\n%s", message, child.log_tail())
+            return False
+        log.error("%s:\n%s", _given_up(ended), child.log_tail())
     elif ended.code != 0:
         log.error("robot %s exited with %s:\n%s", ended.name, ended.code, child.log_tail())
     else:
         log.info("robot %s finished its mission", ended.name)
+    return True
 
 
 def claim_data_dir(data) -> str | None:
@@ -236,8 +238,11 @@ def run(args: argparse.Namespace) -> int:
         while not stop.is_set():
             if args.duration is not None and time.monotonic() - started >= args.duration:
                 break
-            for ended in restarter.check(children, time.monotonic()):
-                _report_exit(log, ended, children[ended.name])
+            given_up = [ended for ended in restarter.check(children, time.monotonic(), stop)
+                        if not _report_exit(log, ended, children[ended.name])]
+            if given_up:
+                raise ChildFailed("\n".join(f"{_given_up(ended)}:\n{children[ended.name].log_tail()}"
+                                             for ended in given_up))
             robots = _robots(children)
             if robots and all(c.proc.poll() == ROBOT_CONFIG_ERROR for c in robots):
                 log.error("every robot exited on its configuration (exit code %d); stopping the fleet",
@@ -249,6 +254,9 @@ def run(args: argparse.Namespace) -> int:
         log.error("%s", exc)
         status = 1
     finally:
+        if restarter.waiting:
+            log.warning("%s had exited and waited to start again when the fleet stopped; "
+                        "their exit codes below are those of that exit", ", ".join(restarter.waiting))
         exits = stop_together(_robots(children), timeout_s=10.0)
         for name in reversed(SERVICES):  # the API, then the mapper, then the router
             if name in children:

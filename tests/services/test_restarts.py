@@ -5,13 +5,14 @@ from __future__ import annotations
 
 import logging
 import sys
+import threading
 import time
 
 import pytest
 
-from rollmap.commands.up import _report_exit, wants_restart
+from rollmap.commands.up import _given_up, _report_exit, wants_restart
 from rollmap.restarts import Backoff, Exit, Restarter
-from rollmap.supervisor import Child, ChildFailed, wait_until
+from rollmap.supervisor import Child, wait_until
 
 
 def test_backoff_doubles_for_quick_exits_gives_up_at_the_fifth_and_starts_over_after_a_stable_run():
@@ -35,28 +36,43 @@ def _check_until(restarter: Restarter, children: dict, n_exits: int, timeout_s: 
     seen: list[Exit] = []
     wait_until(lambda: seen.extend(restarter.check(children, time.monotonic())) or len(seen) >= n_exits,
                timeout_s=timeout_s, every_s=0.02)
+    assert len(seen) >= n_exits, seen
     return seen
 
 
-def test_restarter_starts_a_crashing_child_again_until_it_gives_up_and_leaves_finished_ones_down(tmp_path):
+def test_restarter_starts_crashing_children_again_until_it_gives_up_and_leaves_finished_ones_down(tmp_path):
     children = {"mapper": _exiting(tmp_path, "mapper", 3), "r1": _exiting(tmp_path, "r1", 0),
-                "r2": _exiting(tmp_path, "r2", 2)}
+                "r2": _exiting(tmp_path, "r2", 2), "r3": _exiting(tmp_path, "r3", 1)}
     restarter = Restarter(wants_restart, lambda: Backoff(first_delay_s=0.01, max_delay_s=0.04, max_quick_exits=4))
-    exits = _check_until(restarter, children, n_exits=6)
-    mapper = [e for e in exits if e.name == "mapper"]
-    assert [e.restart_in_s for e in mapper] == [0.02, 0.04, 0.04, None]
-    assert mapper[-1].gave_up and mapper[-1].quick_exits == 4 and all(e.code == 3 for e in mapper)
-    assert restarter.restarts == {"mapper": 3}
-    # Its log holds every start: the same file, appended to.
-    assert children["mapper"].log_path.read_text().count("mapper up") == 4
+    exits = _check_until(restarter, children, n_exits=10)
+    for name in ("mapper", "r3"):  # a service whatever its exit, a robot that failed
+        crashes = [e for e in exits if e.name == name]
+        assert [e.restart_in_s for e in crashes] == [0.02, 0.04, 0.04, None], name
+        assert crashes[-1].gave_up and crashes[-1].quick_exits == 4 and not any(e.gave_up for e in crashes[:-1])
+        assert {e.code for e in crashes} == {children[name].proc.returncode}
+        # Its log holds every start: the same file, appended to.
+        assert children[name].log_path.read_text().count(f"{name} up") == 4
+    assert restarter.restarts == {"mapper": 3, "r3": 3} and restarter.waiting == []
     # A robot that finished its mission (0) or exited on its configuration (2) is reported once, not restarted.
-    robots = {e.name: e for e in exits if e.name != "mapper"}
-    assert robots["r1"].restart_in_s is None and not robots["r1"].gave_up
-    assert robots["r2"].restart_in_s is None and not robots["r2"].gave_up
+    for name in ("r1", "r2"):
+        (ended,) = [e for e in exits if e.name == name]
+        assert ended.restart_in_s is None and not ended.gave_up and ended.quick_exits == 0
     assert restarter.check(children, float("inf")) == []
 
 
-def test_a_robot_that_fails_is_started_again_and_restarting_a_running_child_is_refused(tmp_path):
+def test_a_due_child_is_not_started_once_the_stop_is_set(tmp_path):
+    children = {"api": _exiting(tmp_path, "api", 1)}
+    children["api"].proc.wait()
+    restarter = Restarter(wants_restart)
+    (ended,) = restarter.check(children, time.monotonic())
+    assert ended.restart_in_s == 1.0 and restarter.waiting == ["api"]
+    stop = threading.Event()
+    stop.set()
+    assert restarter.check(children, float("inf"), stop) == [] and restarter.waiting == ["api"]
+    assert restarter.restarts == {} and not children["api"].running
+
+
+def test_the_policy_and_restarting_a_running_child_is_refused(tmp_path):
     assert wants_restart("r1", 1) and wants_restart("r1", -9)
     assert not wants_restart("r1", 0) and not wants_restart("r1", 2)
     assert all(wants_restart(name, code) for name in ("router", "mapper", "api") for code in (0, 1, 2, -9))
@@ -68,16 +84,18 @@ def test_a_robot_that_fails_is_started_again_and_restarting_a_running_child_is_r
         sleeper.stop(timeout_s=5)
 
 
-def test_a_service_given_up_on_stops_the_fleet_and_a_robot_given_up_on_is_logged(tmp_path, caplog):
+def test_a_service_given_up_on_is_to_stop_the_fleet_and_a_robot_given_up_on_is_logged(tmp_path, caplog):
     child = _exiting(tmp_path, "mapper", 2)
     child.proc.wait()
     log = logging.getLogger("test.up")
-    with pytest.raises(ChildFailed, match=r"mapper exited 5 times in a row, each within 10 s of its start "
-                                          r"\(last exit code 2\); not starting it again:\nmapper up"):
-        _report_exit(log, Exit("mapper", 2, 0.3, None, gave_up=True, quick_exits=5), child)
-    with caplog.at_level(logging.WARNING, logger="test.up"):
-        _report_exit(log, Exit("r1", -9, 42.0, 0.5, quick_exits=0), child)
-        _report_exit(log, Exit("r1", 1, 0.3, None, gave_up=True, quick_exits=5), child)
-    assert "r1 exited with code -9 after 42.0 s; starting it again in 0.5 s" in caplog.text
-    assert "r1 exited 5 times in a row" in caplog.text
-    child.stop()
+    mapper = Exit("mapper", 2, 0.3, None, gave_up=True, quick_exits=5, stable_s=10.0)
+    assert not _report_exit(log, mapper, child)
+    assert _given_up(mapper) == ("mapper exited 5 times in a row, each within 10 s of its start (last exit code 2); "
+                                 "not starting it again")
+    with caplog.at_level(logging.INFO, logger="test.up"):
+        assert _report_exit(log, Exit("r1", -9, 42.0, 0.5, stable_s=10.0), child)
+        assert _report_exit(log, Exit("r1", 1, 0.3, None, gave_up=True, quick_exits=5, stable_s=10.0), child)
+        assert _report_exit(log, Exit("r2", 0, 60.0, None, stable_s=10.0), child)
+    assert "r1 exited with code -9 after 42.0 s; starting it again in 0.5 s. Its log ends:\nmapper up" in caplog.text
+    assert "r1 exited 5 times in a row, each within 10 s of its start (last exit code 1)" in caplog.text
+    assert "robot r2 finished its mission" in caplog.text

@@ -8,6 +8,7 @@ with the map kept. Robots run at 4x real time so the whole run stays near one mi
 
 from __future__ import annotations
 
+import ast
 import json
 import os
 import re
@@ -16,6 +17,7 @@ import socket
 import sqlite3
 import subprocess
 import time
+from contextlib import closing
 from pathlib import Path
 
 import httpx
@@ -97,20 +99,22 @@ def _child_pid(parent_pid: int, subcommand: str) -> int:
 
 def _applied_observations(db: Path) -> int:
     """Observations the mapper applied to the map in ``db``, over every robot and run."""
-    with sqlite3.connect(db) as conn:
+    with closing(sqlite3.connect(f"file:{db}?mode=ro", uri=True)) as conn:
         return conn.execute("SELECT COALESCE(SUM(observations), 0) FROM progress").fetchone()[0]
 
 
 def test_up_starts_a_killed_router_and_mapper_again_and_loses_no_observation(tmp_path):
     """SIGKILL the router, then the mapper, of a running `up`: each starts again by itself (Compose's
-    restart policy), the robots reconnect, and they finish with empty outboxes and a map that
-    applied exactly the observations they sent, each once."""
+    restart policy), observations reach the map again after each, and after a Ctrl-C the robots
+    finish with empty outboxes, the map holds exactly the observations they sent, each once, and
+    every part exits 0."""
     api_port, router_port = free_tcp_port(), free_tcp_port()
     data = tmp_path / "rollmap-data"
+    db = data / "map.sqlite"
     up = Child(
         "up",
-        rollmap_command("up", "--robots", "2", "--duration", "70", "--time-scale", str(TIME_SCALE),
-                        "--api-port", str(api_port), "--router-port", str(router_port), "--data-dir", str(data)),
+        rollmap_command("up", "--robots", "2", "--time-scale", str(TIME_SCALE), "--api-port", str(api_port),
+                        "--router-port", str(router_port), "--data-dir", str(data)),
         tmp_path / "up.log",
     ).start()
     url = f"http://127.0.0.1:{api_port}"
@@ -122,29 +126,58 @@ def test_up_starts_a_killed_router_and_mapper_again_and_loses_no_observation(tmp
     try:
         up.wait_log(f"rollmap API: {url}", timeout_s=60)
         assert wait_until(fleet_connected, timeout_s=30), up.log_tail()
-        os.kill(_child_pid(up.proc.pid, "router"), signal.SIGKILL)
-        up.wait_log("router exited with code -9 after", timeout_s=10)
-        assert wait_until(fleet_connected, timeout_s=20), up.log_tail()
-        assert wait_until(lambda: _applied_observations(data / "map.sqlite") >= 5, timeout_s=30), up.log_tail()
-        applied = _applied_observations(data / "map.sqlite")
-        os.kill(_child_pid(up.proc.pid, "mapper"), signal.SIGKILL)
-        up.wait_log("mapper exited with code -9 after", timeout_s=10)
-        more = wait_until(lambda: _applied_observations(data / "map.sqlite") >= applied + 5, timeout_s=30)
-        assert more, up.log_tail()
-        assert up.proc.wait(timeout=120) == 0, up.log_tail()
+        for part in ("router", "mapper"):
+            applied = _applied_observations(db)
+            os.kill(_child_pid(up.proc.pid, part), signal.SIGKILL)
+            up.wait_log(f"{part} exited with code -9 after", timeout_s=10)
+            assert wait_until(fleet_connected, timeout_s=20), up.log_tail()
+            more = wait_until(lambda: _applied_observations(db) >= applied + 3, timeout_s=30)
+            assert more, f"{part}: {applied} observations applied before the kill, no 3 more after:\n{up.log_tail()}"
+        up.proc.send_signal(signal.SIGINT)
+        assert up.proc.wait(timeout=60) == 0, up.log_tail()
     finally:
         up.stop(timeout_s=30)
     log = up.log_tail(100_000)
     assert "started again while the fleet ran: {'router': 1, 'mapper': 1}" in log, log[-3000:]
-    assert "'router': 0" in log and "'mapper': 0" in log and "'api': 0" in log, log[-2000:]
+    exits = ast.literal_eval(re.search(r"stopped: exit codes (\{.*\})", log).group(1))
+    assert exits == {"r1": 0, "r2": 0, "api": 0, "mapper": 0, "router": 0}, log[-3000:]
     sent = 0
     for k in (1, 2):
         robot_log = (data / "logs" / f"r{k}.log").read_text()
         done = re.search(r"observations sent (\d+), re-sent \d+, 0 pending", robot_log)
         assert done, robot_log[-2000:]
         sent += int(done.group(1))
-    assert _applied_observations(data / "map.sqlite") == sent > applied
+    assert _applied_observations(db) == sent > applied
 
+
+def test_up_gives_up_on_a_mapper_that_keeps_failing_and_stops_the_fleet_with_exit_1(tmp_path):
+    """The map is overwritten with bytes that are no SQLite database and the mapper SIGKILLed: each
+    start of it fails at once, so `up` starts it again 1, 2, 4 and 8 s after four quick exits in a
+    row (0.5 s first, if the killed one had run 10 s or more), gives up at the fifth, names it with
+    its log, and stops the fleet with exit 1."""
+    data = tmp_path / "rollmap-data"
+    api_port = free_tcp_port()
+    up = Child("up", rollmap_command("up", "--robots", "1", "--time-scale", str(TIME_SCALE), "--api-port",
+                                     str(api_port), "--router-port", str(free_tcp_port()), "--data-dir", str(data)),
+               tmp_path / "up.log").start()
+    try:
+        up.wait_log(f"rollmap API: http://127.0.0.1:{api_port}", timeout_s=60)
+        for wal in ("map.sqlite-wal", "map.sqlite-shm"):
+            (data / wal).unlink(missing_ok=True)
+        (data / "map.sqlite").write_bytes(b"no map here\n" * 100)
+        os.kill(_child_pid(up.proc.pid, "mapper"), signal.SIGKILL)
+        assert up.proc.wait(timeout=90) == 1, up.log_tail()
+    finally:
+        up.stop(timeout_s=30)
+    log = up.log_tail(100_000)
+    waits = [float(w) for w in re.findall(r"mapper exited with code -?\d+ after [\d.]+ s; starting it again in ([\d.]+) s",
+                                          log)]
+    assert waits[-4:] == [1.0, 2.0, 4.0, 8.0] and waits[:-4] in ([], [0.5]), log[-3000:]
+    given_up = re.search(r"mapper exited 5 times in a row, each within 10 s of its start \(last exit code (\d+)\); "
+                         r"not starting it again", log)
+    assert given_up and given_up.group(1) != "0", log[-3000:]
+    assert f"started again while the fleet ran: {{'mapper': {len(waits)}}}" in log
+    assert (data / "logs" / "mapper.log").read_text().count("mapper ready") == 1  # no restart got that far
 
 def _up(tmp_path, *argv, env=None, timeout_s=60):
     """``rollmap up`` on free ports with its data in tmp_path; the finished process."""

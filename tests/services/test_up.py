@@ -170,8 +170,8 @@ def test_up_gives_up_on_a_mapper_that_keeps_failing_and_stops_the_fleet_with_exi
     finally:
         up.stop(timeout_s=30)
     log = up.log_tail(100_000)
-    waits = [float(w) for w in re.findall(r"mapper exited with code -?\d+ after [\d.]+ s; starting it again in ([\d.]+) s",
-                                          log)]
+    restart = r"mapper exited with code -?\d+ after [\d.]+ s; starting it again in ([\d.]+) s"
+    waits = [float(w) for w in re.findall(restart, log)]
     assert waits[-4:] == [1.0, 2.0, 4.0, 8.0] and waits[:-4] in ([], [0.5]), log[-3000:]
     given_up = re.search(r"mapper exited 5 times in a row, each within 10 s of its start \(last exit code (\d+)\); "
                          r"not starting it again", log)

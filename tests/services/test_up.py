@@ -83,31 +83,39 @@ def test_up_five_robots_map_the_default_world(tmp_path):
 
 
 
-def _child_pid(parent_pid: int, subcommand: str) -> int:
-    """The pid of ``parent_pid``'s child that runs ``rollmap SUBCOMMAND`` (``python -m rollmap.cli
-    SUBCOMMAND ...``), read from /proc."""
+def _child_pid(parent_pid: int, *argv: str) -> int:
+    """The pid of ``parent_pid``'s child whose ``rollmap`` argv starts with ``argv`` (``python -m
+    rollmap.cli ARGV...``: ``("mapper",)``, ``("robot", "--id", "r1")``), read from /proc."""
+    wanted = [a.encode() for a in argv]
     for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
             ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
-            argv = (stat.parent / "cmdline").read_bytes().split(b"\0")
+            cmdline = (stat.parent / "cmdline").read_bytes().split(b"\0")
         except (OSError, IndexError, ValueError):  # a process that ended meanwhile
             continue
-        if ppid == parent_pid and argv[3:4] == [subcommand.encode()]:
+        if ppid == parent_pid and cmdline[3 : 3 + len(wanted)] == wanted:
             return int(stat.parent.name)
-    raise LookupError(f"process {parent_pid} has no 'rollmap {subcommand}' child")
+    raise LookupError(f"process {parent_pid} has no 'rollmap {' '.join(argv)}' child")
+
+
+def _progress(db: Path) -> dict[tuple[str, str], tuple[int, int]]:
+    """(observations applied, last seq) per (robot, run) in the map ``db``."""
+    with closing(sqlite3.connect(f"file:{db}?mode=ro", uri=True)) as conn:
+        rows = conn.execute("SELECT robot_id, run_id, observations, last_seq FROM progress").fetchall()
+    return {(robot, run): (applied, last) for robot, run, applied, last in rows}
 
 
 def _applied_observations(db: Path) -> int:
     """Observations the mapper applied to the map in ``db``, over every robot and run."""
-    with closing(sqlite3.connect(f"file:{db}?mode=ro", uri=True)) as conn:
-        return conn.execute("SELECT COALESCE(SUM(observations), 0) FROM progress").fetchone()[0]
+    return sum(applied for applied, _ in _progress(db).values())
 
 
-def test_up_starts_a_killed_router_and_mapper_again_and_loses_no_observation(tmp_path):
-    """SIGKILL the router, then the mapper, of a running `up`: each starts again by itself (Compose's
-    restart policy), observations reach the map again after each, and after a Ctrl-C the robots
-    finish with empty outboxes, the map holds exactly the observations they sent, each once, and
-    every part exits 0."""
+def test_up_starts_killed_parts_again_and_loses_no_observation(tmp_path):
+    """SIGKILL the router, the mapper, the API and a robot of a running `up`, one after the other:
+    each starts again by itself (Compose's restart policies), the API shows both robots online on
+    its router again and observations reach the map after each. After a Ctrl-C the robots finish
+    with empty outboxes, every run in the map holds each of its seqs once, the robot never killed
+    has exactly the observations it sent, and every part exits 0."""
     api_port, router_port = free_tcp_port(), free_tcp_port()
     data = tmp_path / "rollmap-data"
     db = data / "map.sqlite"
@@ -120,34 +128,43 @@ def test_up_starts_a_killed_router_and_mapper_again_and_loses_no_observation(tmp
     url = f"http://127.0.0.1:{api_port}"
 
     def fleet_connected() -> bool:
-        reply = httpx.get(f"{url}/v1/robots").json()
+        try:
+            reply = httpx.get(f"{url}/v1/robots").json()
+        except httpx.HTTPError:  # the API killed and not yet back
+            return False
         return reply["router_connected"] and reply["online"] == 2
 
     try:
         up.wait_log(f"rollmap API: {url}", timeout_s=60)
         assert wait_until(fleet_connected, timeout_s=30), up.log_tail()
-        for part in ("router", "mapper"):
-            applied = _applied_observations(db)
-            os.kill(_child_pid(up.proc.pid, part), signal.SIGKILL)
-            up.wait_log(f"{part} exited with code -9 after", timeout_s=10)
-            assert wait_until(fleet_connected, timeout_s=20), up.log_tail()
+        for part in (("router",), ("mapper",), ("api",), ("robot", "--id", "r1")):
+            name, applied = part[-1], _applied_observations(db)
+            os.kill(_child_pid(up.proc.pid, *part), signal.SIGKILL)
+            up.wait_log(f"{name} exited with code -9 after", timeout_s=10)
+            assert wait_until(fleet_connected, timeout_s=20), f"{name}:\n{up.log_tail()}"
             more = wait_until(lambda: _applied_observations(db) >= applied + 3, timeout_s=30)
-            assert more, f"{part}: {applied} observations applied before the kill, no 3 more after:\n{up.log_tail()}"
+            assert more, f"{name}: {applied} observations applied before the kill, no 3 more after:\n{up.log_tail()}"
+        # The API holds a robot online for its 1.5 s debounce: the new r1 is back once its run reaches the map.
+        assert wait_until(lambda: sorted(robot for robot, _ in _progress(db)) == ["r1", "r1", "r2"], timeout_s=30)
         up.proc.send_signal(signal.SIGINT)
         assert up.proc.wait(timeout=60) == 0, up.log_tail()
     finally:
         up.stop(timeout_s=30)
     log = up.log_tail(100_000)
-    assert "started again while the fleet ran: {'router': 1, 'mapper': 1}" in log, log[-3000:]
+    assert "started again while the fleet ran: {'router': 1, 'mapper': 1, 'api': 1, 'r1': 1}" in log, log[-3000:]
     exits = ast.literal_eval(re.search(r"stopped: exit codes (\{.*\})", log).group(1))
     assert exits == {"r1": 0, "r2": 0, "api": 0, "mapper": 0, "router": 0}, log[-3000:]
-    sent = 0
+    progress = _progress(db)
+    assert all(applied == last + 1 for applied, last in progress.values()), progress  # no seq missing
     for k in (1, 2):
         robot_log = (data / "logs" / f"r{k}.log").read_text()
-        done = re.search(r"observations sent (\d+), re-sent \d+, 0 pending", robot_log)
-        assert done, robot_log[-2000:]
-        sent += int(done.group(1))
-    assert _applied_observations(db) == sent > applied
+        assert re.search(r"observations sent \d+, re-sent \d+, 0 pending", robot_log), robot_log[-2000:]
+        box = Outbox(data / "outbox" / f"r{k}.sqlite")
+        assert box.pending_runs() == {}, f"r{k}"
+        box.close()
+    sent = re.search(r"observations sent (\d+), re-sent \d+, 0 pending", (data / "logs" / "r2.log").read_text())
+    ((r2_applied, _),) = [v for (robot, _), v in progress.items() if robot == "r2"]
+    assert r2_applied == int(sent.group(1)) > 0
 
 
 def test_up_gives_up_on_a_mapper_that_keeps_failing_and_stops_the_fleet_with_exit_1(tmp_path):

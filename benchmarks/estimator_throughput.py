@@ -6,15 +6,22 @@ a robot would feed it, windows and their features included; the plain per-sample
 same equations (the tests' oracle, ``tests/estimator/estimator_reference.py``) runs over the same
 log in the same run as the baseline. A sample is one log row: both wheels at one tick.
 
-    python benchmarks/estimator_throughput.py [--repeats 3] [--reference-repeats 2] [--chunk-s 0.05]
+    python benchmarks/estimator_throughput.py [--rounds 5] [--estimator-s 3] [--chunk-s 0.05]
 
-Both sides are timed the same way, best of their repeats, by wall clock (``time.perf_counter``)
-and by this process's CPU time (``time.process_time``). The last line printed is one JSON object:
-``samples_per_s`` (best wall-clock run), ``reference_samples_per_s``, ``speedup_vs_reference``,
-``realtime_factor`` (log seconds per wall second), the same per CPU second
+Both sides are timed in the same rounds, one after the other: in each, the estimator passes over
+the log again and again for at least ``--estimator-s`` of CPU time, then the reference passes over
+it once (6-10 s). Each side's rate in a round is its samples over its time, by wall clock
+(``time.perf_counter``) and by this process's CPU time (``time.process_time``), and the figures are
+the medians over the rounds. Until 2026-12-25 they were the best of 3 single estimator passes
+(0.12-0.18 s each) against the best of 2 reference passes: a single pass can fall in a burst of
+boost clock that the longer reference passes do not get (on a 2-core AMD EPYC, 2026-12-25: the
+first pass 0.119 s, the next five 0.152-0.179 s, CPU time alike), and four runs of that benchmark
+gave 41.0, 79.7, 49.2 and 51.1 times the reference. The last line printed is one JSON object:
+``samples_per_s``, ``reference_samples_per_s``, ``speedup_vs_reference`` (median of the rounds'
+ratios), ``realtime_factor`` (log seconds per wall second), the same per CPU second
 (``samples_per_cpu_s``, ``reference_samples_per_cpu_s``, ``speedup_vs_reference_cpu``,
-``realtime_factor_cpu``: what a busy shared machine distorts less), ``windows``, ``samples``,
-``chunk_samples`` and the targets.
+``realtime_factor_cpu``: what a busy shared machine distorts less), ``speedup_vs_reference_rounds``
+(each round's wall-clock ratio), ``windows``, ``samples``, ``chunk_samples`` and the targets.
 """
 
 from __future__ import annotations
@@ -27,6 +34,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMB
 
 import argparse  # noqa: E402
 import json  # noqa: E402
+import statistics  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -69,10 +77,22 @@ def run_estimator(profile, log, chunk: int) -> tuple[float, float, int]:
     return time.perf_counter() - w0, time.process_time() - c0, windows
 
 
+def sustained_estimator(profile, log, chunk: int, min_cpu_s: float) -> tuple[float, float, int, int]:
+    """(wall s, CPU s, windows of one pass, passes) of the estimator over ``log`` again and again
+    until ``min_cpu_s`` of CPU time has passed, so that its rate is one of sustained clocks."""
+    wall = cpu = 0.0
+    passes = windows = 0
+    while cpu < min_cpu_s:
+        w, c, windows = run_estimator(profile, log, chunk)
+        wall, cpu, passes = wall + w, cpu + c, passes + 1
+    return wall, cpu, windows, passes
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--reference-repeats", type=int, default=2)
+    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--estimator-s", type=float, default=3.0,
+                        help="CPU seconds of estimator passes per round (default 3)")
     parser.add_argument("--chunk-s", type=float, default=0.05)
     args = parser.parse_args()
 
@@ -89,39 +109,39 @@ def main() -> None:
 
     run_estimator(profile, type(log)(time_s=log.time_s[:20000], current_ref_a=log.current_ref_a[:20000],
                                      encoder_counts=log.encoder_counts[:20000], source="warm-up"), chunk)
-    best_wall = best_cpu = float("inf")
+    rates: dict[str, list[float]] = {"wall": [], "cpu": [], "ref_wall": [], "ref_cpu": []}
+    ratios, ratios_cpu = [], []
     windows = 0
-    for i in range(args.repeats):
-        wall, cpu, windows = run_estimator(profile, log, chunk)
-        best_wall, best_cpu = min(best_wall, wall), min(best_cpu, cpu)
-        print(f"estimator run {i + 1}: {wall:.3f} s wall, {cpu:.3f} s CPU, {windows} windows", flush=True)
-
-    ref_wall = ref_cpu = float("inf")
-    for i in range(args.reference_repeats):
+    for i in range(args.rounds):
+        wall, cpu, windows, passes = sustained_estimator(profile, log, chunk, args.estimator_s)
         w0, c0 = time.perf_counter(), time.process_time()
         reference_estimate(profile, log.time_s, log.current_ref_a, log.encoder_counts)
-        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
-        ref_wall, ref_cpu = min(ref_wall, wall), min(ref_cpu, cpu)
-        print(f"reference run {i + 1}: {wall:.1f} s wall, {cpu:.1f} s CPU", flush=True)
+        ref_wall, ref_cpu = time.perf_counter() - w0, time.process_time() - c0
+        for key, value in (("wall", passes * n / wall), ("cpu", passes * n / cpu), ("ref_wall", n / ref_wall),
+                           ("ref_cpu", n / ref_cpu)):
+            rates[key].append(value)
+        ratios.append(rates["wall"][-1] / rates["ref_wall"][-1])
+        ratios_cpu.append(rates["cpu"][-1] / rates["ref_cpu"][-1])
+        print(f"round {i + 1}: estimator {passes} passes in {wall:.2f} s wall, {cpu:.2f} s CPU, {windows} windows "
+              f"a pass; reference {ref_wall:.1f} s wall, {ref_cpu:.1f} s CPU; {ratios[-1]:.1f} times", flush=True)
 
-    samples_per_s = n / best_wall
-    reference_per_s = n / ref_wall
+    median = {key: statistics.median(values) for key, values in rates.items()}
     print(json.dumps({
-        "samples_per_s": round(samples_per_s),
-        "reference_samples_per_s": round(reference_per_s),
-        "speedup_vs_reference": round(samples_per_s / reference_per_s, 1),
-        "realtime_factor": round(samples_per_s * ts, 1),
-        "samples_per_cpu_s": round(n / best_cpu),
-        "reference_samples_per_cpu_s": round(n / ref_cpu),
-        "speedup_vs_reference_cpu": round(ref_cpu / best_cpu, 1),
-        "realtime_factor_cpu": round(n / best_cpu * ts, 1),
+        "samples_per_s": round(median["wall"]),
+        "reference_samples_per_s": round(median["ref_wall"]),
+        "speedup_vs_reference": round(statistics.median(ratios), 1),
+        "realtime_factor": round(median["wall"] * ts, 1),
+        "samples_per_cpu_s": round(median["cpu"]),
+        "reference_samples_per_cpu_s": round(median["ref_cpu"]),
+        "speedup_vs_reference_cpu": round(statistics.median(ratios_cpu), 1),
+        "realtime_factor_cpu": round(median["cpu"] * ts, 1),
+        "speedup_vs_reference_rounds": [round(r, 1) for r in ratios],
         "windows": windows,
         "samples": n,
         "chunk_samples": chunk,
         "target_realtime_factor": TARGET_REALTIME_FACTOR,
         "target_speedup_vs_reference": TARGET_SPEEDUP,
     }))
-
 
 if __name__ == "__main__":
     main()

@@ -82,7 +82,6 @@ def test_up_five_robots_map_the_default_world(tmp_path):
         box.close()
 
 
-
 def _child_pid(parent_pid: int, *argv: str) -> int:
     """The pid of ``parent_pid``'s child whose ``rollmap`` argv starts with ``argv`` (``python -m
     rollmap.cli ARGV...``: ``("mapper",)``, ``("robot", "--id", "r1")``), read from /proc."""

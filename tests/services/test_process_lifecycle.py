@@ -26,41 +26,20 @@ import time
 import httpx
 import pytest
 
+from processes import pids_with, processes_with
 from rollmap.supervisor import Child, free_tcp_port, rollmap_command, stop_together, tcp_port_in_use, wait_until
-
-
-def _processes_with(text: str, *more: str) -> dict[int, str]:
-    """Command lines by pid of the processes (other than this one) whose command line contains ``text``
-    and every one of ``more`` (the fleet's router port keeps another fleet's robots of the same id out)."""
-    found = {}
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit() or int(entry) == os.getpid():
-            continue
-        try:
-            with open(f"/proc/{entry}/cmdline", "rb") as f:
-                cmdline = f.read().replace(b"\0", b" ").decode(errors="replace")
-        except OSError:
-            continue
-        if text in cmdline and all(m in cmdline for m in more):
-            found[int(entry)] = cmdline
-    return found
-
-
-def _pids_with(text: str, *more: str) -> list[int]:
-    """Pids of `_processes_with`."""
-    return list(_processes_with(text, *more))
 
 
 def _wait_gone(text: str, timeout_s: float) -> dict[int, str]:
     """Wait until no process with ``text`` in its command line is left; the command lines by pid of
     those still left after ``timeout_s``, so a failure names which child stayed."""
-    wait_until(lambda: not _pids_with(text), timeout_s=timeout_s)
-    return _processes_with(text)
+    wait_until(lambda: not pids_with(text), timeout_s=timeout_s)
+    return processes_with(text)
 
 
 def _kill_left(text: str) -> None:
     """SIGKILL whatever a failed test left (stopped processes included)."""
-    for pid in _pids_with(text):
+    for pid in pids_with(text):
         os.kill(pid, signal.SIGKILL)
 
 
@@ -92,7 +71,7 @@ def test_a_service_waiting_for_its_router_stops_at_once_on_a_signal(tmp_path, se
     assert log.count(": waiting for the router at") == 1, log  # one notice, however long it waits
     assert f"stopped while waiting for the router at {endpoint}" in log, log
     assert "Traceback" not in log, log
-    assert not _pids_with(endpoint)
+    assert not pids_with(endpoint)
 
 
 def test_a_mapper_waiting_for_its_router_starts_when_the_router_comes(tmp_path):
@@ -108,7 +87,7 @@ def test_a_mapper_waiting_for_its_router_starts_when_the_router_comes(tmp_path):
     finally:
         stop_together([mapper, router], timeout_s=10)
     assert not mapper.killed and not router.killed
-    assert not _pids_with(endpoint)
+    assert not pids_with(endpoint)
 
 
 STUBBORN = ("import signal, sys, time\n"
@@ -307,7 +286,7 @@ def test_up_stops_its_fleet_on_sighup(tmp_path):
     up, router_port, _ = _start_up(tmp_path, robots=1)
     fleet = f"127.0.0.1:{router_port}"  # in every child's command line
     try:
-        assert len(_pids_with(fleet)) == 4  # router, mapper, API, r1
+        assert len(pids_with(fleet)) == 4  # router, mapper, API, r1
         up.proc.send_signal(signal.SIGHUP)
         assert up.proc.wait(timeout=60) == 0, up.log_tail()
     finally:
@@ -323,7 +302,7 @@ def test_a_sigkilled_up_leaves_no_child_behind(tmp_path):
     up, router_port, _ = _start_up(tmp_path, robots=1)
     fleet = f"127.0.0.1:{router_port}"
     try:
-        assert len(_pids_with(fleet)) == 4
+        assert len(pids_with(fleet)) == 4
         up.proc.kill()
         assert up.proc.wait(timeout=10) == -signal.SIGKILL
         left = _wait_gone(fleet, timeout_s=60)  # each child got SIGTERM from the kernel when up died
@@ -338,14 +317,14 @@ def test_robots_waiting_for_a_frozen_mapper_stop_together_and_up_names_the_kille
     up, router_port, url = _start_up(tmp_path, robots=3)
     fleet = f"127.0.0.1:{router_port}"
     try:
-        robots = {r: _pids_with(f"--id {r} ", fleet) for r in ("r1", "r2", "r3")}
+        robots = {r: pids_with(f"--id {r} ", fleet) for r in ("r1", "r2", "r3")}
         assert all(len(p) == 1 for p in robots.values()), robots
-        [mapper] = _pids_with("--db", fleet)
+        [mapper] = pids_with("--db", fleet)
         os.kill(mapper, signal.SIGSTOP)  # frozen: no acknowledgements, SIGINT and SIGTERM stay pending
         time.sleep(4.0)  # every robot publishes a few observations that stay unacknowledged
         sent = time.monotonic()
         up.proc.send_signal(signal.SIGINT)
-        assert wait_until(lambda: not any(_pids_with(f"--id {r} ", fleet) for r in robots), timeout_s=40)
+        assert wait_until(lambda: not any(pids_with(f"--id {r} ", fleet) for r in robots), timeout_s=40)
         robots_took = time.monotonic() - sent
         code = up.proc.wait(timeout=60)
         up_took = time.monotonic() - sent

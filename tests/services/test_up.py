@@ -23,6 +23,7 @@ from pathlib import Path
 import httpx
 import pytest
 
+from processes import pids_with
 from rollmap.cli import main
 from rollmap.supervisor import Child, free_tcp_port, rollmap_command, wait_until
 from services.estimator.outbox import Outbox
@@ -74,27 +75,26 @@ def test_up_five_robots_map_the_default_world(tmp_path):
     assert tables, f"{db} has no tables"
     # Each robot stopped only after the mapper acknowledged every observation in its durable outbox.
     for k in range(1, 6):
-        robot_log = (data / "logs" / f"r{k}.log").read_text()
-        sent = re.search(r"observations sent (\d+), re-sent \d+, 0 pending", robot_log)
-        assert sent and int(sent.group(1)) >= 20, robot_log[-2000:]
-        box = Outbox(data / "outbox" / f"r{k}.sqlite")
-        assert box.pending_runs() == {}, f"r{k}"
-        box.close()
+        assert _robot_sent(data, k) >= 20, f"r{k}"
 
 
-def _child_pid(parent_pid: int, *argv: str) -> int:
-    """The pid of ``parent_pid``'s child whose ``rollmap`` argv starts with ``argv`` (``python -m
-    rollmap.cli ARGV...``: ``("mapper",)``, ``("robot", "--id", "r1")``), read from /proc."""
-    wanted = [a.encode() for a in argv]
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
-            cmdline = (stat.parent / "cmdline").read_bytes().split(b"\0")
-        except (OSError, IndexError, ValueError):  # a process that ended meanwhile
-            continue
-        if ppid == parent_pid and cmdline[3 : 3 + len(wanted)] == wanted:
-            return int(stat.parent.name)
-    raise LookupError(f"process {parent_pid} has no 'rollmap {' '.join(argv)}' child")
+def _kill_child(router_port: int, part: str) -> None:
+    """SIGKILL the one process of the fleet on ``router_port`` that runs ``rollmap PART`` (``mapper``,
+    ``robot --id r1``): every part's command line holds the router's endpoint."""
+    (pid,) = pids_with(f"rollmap.cli {part} ", f"tcp/127.0.0.1:{router_port}")
+    os.kill(pid, signal.SIGKILL)
+
+
+def _robot_sent(data: Path, k: int) -> int:
+    """Observations robot ``rK`` of a stopped fleet sent, once its log says nothing was left pending
+    and its outbox holds nothing unacknowledged."""
+    robot_log = (data / "logs" / f"r{k}.log").read_text()
+    done = re.search(r"observations sent (\d+), re-sent \d+, 0 pending", robot_log)
+    assert done, robot_log[-2000:]
+    box = Outbox(data / "outbox" / f"r{k}.sqlite")
+    assert box.pending_runs() == {}, f"r{k}"
+    box.close()
+    return int(done.group(1))
 
 
 def _progress(db: Path) -> dict[tuple[str, str], tuple[int, int]]:
@@ -136,9 +136,9 @@ def test_up_starts_killed_parts_again_and_loses_no_observation(tmp_path):
     try:
         up.wait_log(f"rollmap API: {url}", timeout_s=60)
         assert wait_until(fleet_connected, timeout_s=30), up.log_tail()
-        for part in (("router",), ("mapper",), ("api",), ("robot", "--id", "r1")):
-            name, applied = part[-1], _applied_observations(db)
-            os.kill(_child_pid(up.proc.pid, *part), signal.SIGKILL)
+        for part in ("router", "mapper", "api", "robot --id r1"):
+            name, applied = part.split()[-1], _applied_observations(db)
+            _kill_child(router_port, part)
             up.wait_log(f"{name} exited with code -9 after", timeout_s=10)
             assert wait_until(fleet_connected, timeout_s=20), f"{name}:\n{up.log_tail()}"
             more = wait_until(lambda: _applied_observations(db) >= applied + 3, timeout_s=30)
@@ -155,15 +155,9 @@ def test_up_starts_killed_parts_again_and_loses_no_observation(tmp_path):
     assert exits == {"r1": 0, "r2": 0, "api": 0, "mapper": 0, "router": 0}, log[-3000:]
     progress = _progress(db)
     assert all(applied == last + 1 for applied, last in progress.values()), progress  # no seq missing
-    for k in (1, 2):
-        robot_log = (data / "logs" / f"r{k}.log").read_text()
-        assert re.search(r"observations sent \d+, re-sent \d+, 0 pending", robot_log), robot_log[-2000:]
-        box = Outbox(data / "outbox" / f"r{k}.sqlite")
-        assert box.pending_runs() == {}, f"r{k}"
-        box.close()
-    sent = re.search(r"observations sent (\d+), re-sent \d+, 0 pending", (data / "logs" / "r2.log").read_text())
+    _robot_sent(data, 1)
     ((r2_applied, _),) = [v for (robot, _), v in progress.items() if robot == "r2"]
-    assert r2_applied == int(sent.group(1)) > 0
+    assert r2_applied == _robot_sent(data, 2) > 0
 
 
 def test_up_gives_up_on_a_mapper_that_keeps_failing_and_stops_the_fleet_with_exit_1(tmp_path):
@@ -172,16 +166,16 @@ def test_up_gives_up_on_a_mapper_that_keeps_failing_and_stops_the_fleet_with_exi
     row (0.5 s first, if the killed one had run 10 s or more), gives up at the fifth, names it with
     its log, and stops the fleet with exit 1."""
     data = tmp_path / "rollmap-data"
-    api_port = free_tcp_port()
+    api_port, router_port = free_tcp_port(), free_tcp_port()
     up = Child("up", rollmap_command("up", "--robots", "1", "--time-scale", str(TIME_SCALE), "--api-port",
-                                     str(api_port), "--router-port", str(free_tcp_port()), "--data-dir", str(data)),
+                                     str(api_port), "--router-port", str(router_port), "--data-dir", str(data)),
                tmp_path / "up.log").start()
     try:
         up.wait_log(f"rollmap API: http://127.0.0.1:{api_port}", timeout_s=60)
         for wal in ("map.sqlite-wal", "map.sqlite-shm"):
             (data / wal).unlink(missing_ok=True)
         (data / "map.sqlite").write_bytes(b"no map here\n" * 100)
-        os.kill(_child_pid(up.proc.pid, "mapper"), signal.SIGKILL)
+        _kill_child(router_port, "mapper")
         assert up.proc.wait(timeout=90) == 1, up.log_tail()
     finally:
         up.stop(timeout_s=30)

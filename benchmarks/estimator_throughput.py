@@ -110,7 +110,6 @@ def main() -> None:
     run_estimator(profile, type(log)(time_s=log.time_s[:20000], current_ref_a=log.current_ref_a[:20000],
                                      encoder_counts=log.encoder_counts[:20000], source="warm-up"), chunk)
     rates: dict[str, list[float]] = {"wall": [], "cpu": [], "ref_wall": [], "ref_cpu": []}
-    ratios, ratios_cpu = [], []
     windows = 0
     for i in range(args.rounds):
         wall, cpu, windows, passes = sustained_estimator(profile, log, chunk, args.estimator_s)
@@ -120,11 +119,12 @@ def main() -> None:
         for key, value in (("wall", passes * n / wall), ("cpu", passes * n / cpu), ("ref_wall", n / ref_wall),
                            ("ref_cpu", n / ref_cpu)):
             rates[key].append(value)
-        ratios.append(rates["wall"][-1] / rates["ref_wall"][-1])
-        ratios_cpu.append(rates["cpu"][-1] / rates["ref_cpu"][-1])
         print(f"round {i + 1}: estimator {passes} passes in {wall:.2f} s wall, {cpu:.2f} s CPU, {windows} windows "
-              f"a pass; reference {ref_wall:.1f} s wall, {ref_cpu:.1f} s CPU; {ratios[-1]:.1f} times", flush=True)
+              f"a pass; reference {ref_wall:.1f} s wall, {ref_cpu:.1f} s CPU; "
+              f"{rates['wall'][-1] / rates['ref_wall'][-1]:.1f} times", flush=True)
 
+    ratios = [est / ref for est, ref in zip(rates["wall"], rates["ref_wall"])]
+    ratios_cpu = [est / ref for est, ref in zip(rates["cpu"], rates["ref_cpu"])]
     median = {key: statistics.median(values) for key, values in rates.items()}
     print(json.dumps({
         "samples_per_s": round(median["wall"]),

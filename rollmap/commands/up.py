@@ -238,8 +238,10 @@ def run(args: argparse.Namespace) -> int:
         while not stop.is_set():
             if args.duration is not None and time.monotonic() - started >= args.duration:
                 break
-            given_up = [ended for ended in restarter.check(children, time.monotonic(), stop)
-                        if not _report_exit(log, ended, children[ended.name])]
+            given_up = []
+            for ended in restarter.check(children, time.monotonic(), stop):
+                if not _report_exit(log, ended, children[ended.name]):
+                    given_up.append(ended)
             if given_up:
                 raise ChildFailed("\n".join(f"{_given_up(ended)}:\n{children[ended.name].log_tail()}"
                                              for ended in given_up))

@@ -416,18 +416,24 @@ def test_a_link_reset_ends_the_stream_as_a_close_does(profile, gravel, caplog):
     with socket.create_server(("127.0.0.1", 0)) as server:
         server.settimeout(10)
 
+        every_row_read = threading.Event()
+
         def bridge():
             connection, _ = server.accept()
             connection.sendall(part)
-            time.sleep(0.3)  # the rows are read before the reset discards what is unread
+            every_row_read.wait(timeout=10)  # a reset discards what the reader has not read yet
             connection.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
             connection.close()
 
         writer = threading.Thread(target=bridge)
         writer.start()
+        chunks = []
         with caplog.at_level(logging.WARNING, logger="services.estimator.live"):
-            chunks = list(live_chunks(LiveInput(f"tcp:127.0.0.1:{server.getsockname()[1]}"), _decoder(profile), 100,
-                                      threading.Event()))
+            for chunk in live_chunks(LiveInput(f"tcp:127.0.0.1:{server.getsockname()[1]}"), _decoder(profile), 100,
+                                     threading.Event()):
+                chunks.append(chunk)
+                if sum(len(c[0]) for c in chunks) == n_rows:
+                    every_row_read.set()
         writer.join(timeout=10)
     assert np.array_equal(np.concatenate([c[0] for c in chunks]), robot_log.time_s[:n_rows])
     assert any("the link was reset (Connection reset by peer)" in r.getMessage() for r in caplog.records)

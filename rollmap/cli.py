@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import signal
 import sys
 
 # Every rollmap process works on one robot stream or one small fit at a time; BLAS thread pools
@@ -55,10 +56,17 @@ def main(argv: list[str] | None = None) -> int:
 
     die_with_supervisor()
     args = build_parser().parse_args(argv)
+    service = getattr(args, "stops_on_signal", False)
+    if service:
+        # SIGTERM raises KeyboardInterrupt like SIGINT until the service installs its own handlers
+        # (`services.signals`): a stop that comes while it still imports (a part that ``rollmap up``
+        # started again as the fleet stops) ends it as cleanly as one that comes later.
+        signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
-        return 130
+        # A service's SIGINT is its normal stop (exit 0), whenever it comes; a tool's is Ctrl-C (130).
+        return 0 if service else 130
 
 
 if __name__ == "__main__":

@@ -23,7 +23,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--offline-debounce", type=float, default=None,
                    help="seconds a robot's liveliness token may be gone before it is offline (default 1.5)")
     add_logging_args(p)
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, stops_on_signal=True)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -28,7 +28,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--max-batch", type=int, default=2000, help="observations applied per SQLite transaction")
     add_zenoh_args(parser, "client")
     add_logging_args(parser)
-    parser.set_defaults(func=run)
+    parser.set_defaults(func=run, stops_on_signal=True)
 
 
 def run(args: argparse.Namespace) -> int:

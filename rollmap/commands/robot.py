@@ -95,7 +95,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_metrics_args(p)
     add_zenoh_args(p, "client")
     add_logging_args(p)
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, stops_on_signal=True)
 
 
 def build_source(args, profile, stop):

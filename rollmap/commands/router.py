@@ -20,7 +20,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_zenoh_args(parser, "router")
     add_metrics_args(parser)
     add_logging_args(parser)
-    parser.set_defaults(func=run)
+    parser.set_defaults(func=run, stops_on_signal=True)
 
 
 def run(args: argparse.Namespace) -> int:

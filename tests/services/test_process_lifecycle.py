@@ -1,5 +1,6 @@
 """Starting and stopping the fleet's processes under real signals, with real processes only.
 
+- A service stopped while it still imports exits 0, as one stopped later does.
 - A robot, mapper or API that waits for a router that is not there stops at once on SIGINT or
   SIGTERM (``zenoh.open`` waits in native code, where Python ran no signal handler), and says once
   what it waits for; one whose router comes later starts normally.
@@ -72,6 +73,48 @@ def test_a_service_waiting_for_its_router_stops_at_once_on_a_signal(tmp_path, se
     assert f"stopped while waiting for the router at {endpoint}" in log, log
     assert "Traceback" not in log, log
     assert not pids_with(endpoint)
+
+
+def _has_mapped(pid: int, library: str) -> bool:
+    """Whether process ``pid`` has a file whose name contains ``library`` mapped (an extension module
+    it imported); False once it is gone."""
+    try:
+        with open(f"/proc/{pid}/maps") as maps:
+            return library in maps.read()
+    except OSError:
+        return False
+
+
+SERVICES = {**SERVICES_WAITING, "router": lambda tmp: ["router"]}
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+@pytest.mark.parametrize("service", SERVICES)
+def test_a_service_stopped_while_it_still_imports_exits_0(tmp_path, service, sig):
+    """A stop that comes before the service has installed its own handlers (``rollmap up`` stopping
+    as a part it started again still imports its modules) is its normal stop too: exit 0, no
+    traceback, not the 130 of an interrupted tool nor the -15 of SIGTERM's default action.
+
+    The signal goes as soon as zenoh's extension is mapped; the router has little left to import
+    then, so a start whose stop came after its imports (its log says it got ready or waits for its
+    router) is tried again, up to 5 starts, each of which must exit 0."""
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    option = "--listen" if service == "router" else "--connect"
+    for attempt in range(5):
+        child = Child(service, rollmap_command(*SERVICES[service](tmp_path), option, endpoint),
+                      tmp_path / f"{service}-{attempt}.log").start()
+        try:
+            assert wait_until(lambda: _has_mapped(child.proc.pid, "zenoh.abi3.so"), timeout_s=30, every_s=0.002)
+            child.proc.send_signal(sig)
+            code = child.proc.wait(timeout=10)
+        finally:
+            child.stop(timeout_s=5)
+        log = child.log_tail(100_000)
+        assert code == 0, log
+        assert "Traceback" not in log, log
+        if "ready" not in log and "waiting for the router" not in log:
+            return
+    pytest.fail(f"every stop of 5 came after {service}'s imports")
 
 
 def test_a_mapper_waiting_for_its_router_starts_when_the_router_comes(tmp_path):

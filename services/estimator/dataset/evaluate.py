@@ -35,7 +35,14 @@ partitions with the training rows' features from an inner 3-fold, as forest feat
 published, but grouped 75.50 -> 68.53 % (they learn which run a tuple came from; alone 83.0 %
 published, 48.9 % grouped); a second forest on 10-sample windows scoring each test window's two
 10-sample sub-windows, blended: 91.38-91.42 %, grouped 75.2-75.4 %, 2.1x the CPU, no more than a
-second 11-sample forest of another seed averaged in (91.28 %). With the placed
+second 11-sample forest of another seed averaged in (91.28 %); a small 1-D CNN (PyTorch, three
+convolutions over 17 channels computed from the window's own 11 samples: currents, speeds, their
+sums and differences, accelerations, rolling torque, 0 A flags; dequantisation noise as
+augmentation; early stopping on an inner split of the training partitions, grouped by run for the
+grouped protocol): alone 89.06 % published, 66.00 % grouped; with these features joined at its
+dense layer 89.52 / 66.73 % (three nets averaged 90.41 / 68.63 %); blended with the forest at a
+weight chosen on the inner split 91.25-91.80 % published but grouped 75.50 -> 72.75-73.92 % (a
+weight of 0.25 chosen on the test folds themselves: at most 91.89 / 75.07 %). With the placed
 windows, against 90.67 %: per-side quantisation and robust statistics (distinct speed and current
 levels, constant-speed runs, sign reversals of the speed derivative and of current steps, samples
 at 0 A and at the 0.59 A bias, skew, kurtosis, MAD, jerk: 90.72 %); acceleration-conditioned

@@ -143,5 +143,6 @@ def main() -> None:
         "target_speedup_vs_reference": TARGET_SPEEDUP,
     }))
 
+
 if __name__ == "__main__":
     main()

@@ -189,6 +189,7 @@ def test_up_gives_up_on_a_mapper_that_keeps_failing_and_stops_the_fleet_with_exi
     assert f"started again while the fleet ran: {{'mapper': {len(waits)}}}" in log
     assert (data / "logs" / "mapper.log").read_text().count("mapper ready") == 1  # no restart got that far
 
+
 def _up(tmp_path, *argv, env=None, timeout_s=60):
     """``rollmap up`` on free ports with its data in tmp_path; the finished process."""
     ports = ["--api-port", str(free_tcp_port()), "--router-port", str(free_tcp_port())]

@@ -90,11 +90,14 @@ def test_fuzz_100k_malformed_rejected_counted_map_unchanged(service_children, tm
                     pubs["fz"].put(obs.to_json_bytes())
         for obs in valid_iter:
             pubs["fz"].put(obs.to_json_bytes())
+        # a plain put defaults to CongestionControl.DROP, which under this flood can drop them all
+        block = zenoh.CongestionControl.BLOCK
         for kind in ("pose", "status", "torque"):  # the API's subscriptions get garbage too
             for j in range(300):
-                session.put(keys.robot_key("fz", kind), bytes(rng.getrandbits(8) for _ in range(j % 50)))
+                session.put(keys.robot_key("fz", kind), bytes(rng.getrandbits(8) for _ in range(j % 50)),
+                            congestion_control=block)
         for j in range(50):
-            session.put(f"rollmap/robots/NOT_AN_ID{j}/observation", b"{}")
+            session.put(f"rollmap/robots/NOT_AN_ID{j}/observation", b"{}", congestion_control=block)
         expected_reasons["duplicate"] = len(order) - len(valid)
         expected_reasons["bad_key"] = 50
         total_rejects = N_MALFORMED + len(order) - len(valid) + 50

@@ -385,10 +385,11 @@ def test_chunks_come_as_the_link_delivers_them_and_a_stop_ends_a_silent_link(pro
     writer.start()
     try:
         chunks = live_chunks(LiveInput(str(fifo)), _decoder(profile), 100, stop)
-        got = []
+        got, n_got = [], 0
         for chunk in chunks:
             got.append(chunk)
-            if sum(len(c[0]) for c in got) == n_first:
+            n_got += len(chunk[0])
+            if n_got == n_first:
                 stop.set()  # everything sent has arrived, in spite of the partial chunks
         assert all(not isinstance(c, Discontinuity) and 0 < len(c[0]) <= 100 for c in got)
         assert np.array_equal(np.concatenate([c[0] for c in got]), robot_log.time_s[:n_first])
@@ -427,12 +428,13 @@ def test_a_link_reset_ends_the_stream_as_a_close_does(profile, gravel, caplog):
 
         writer = threading.Thread(target=bridge)
         writer.start()
-        chunks = []
+        chunks, n_read = [], 0
         with caplog.at_level(logging.WARNING, logger="services.estimator.live"):
             for chunk in live_chunks(LiveInput(f"tcp:127.0.0.1:{server.getsockname()[1]}"), _decoder(profile), 100,
                                      threading.Event()):
                 chunks.append(chunk)
-                if sum(len(c[0]) for c in chunks) == n_rows:
+                n_read += len(chunk[0])
+                if n_read == n_rows:
                     every_row_read.set()
         writer.join(timeout=10)
     assert np.array_equal(np.concatenate([c[0] for c in chunks]), robot_log.time_s[:n_rows])

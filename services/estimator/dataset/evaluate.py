@@ -38,7 +38,9 @@ published, 48.9 % grouped); a second forest on 10-sample windows scoring each te
 second 11-sample forest of another seed averaged in (91.28 %); LightGBM (600 trees, 63 leaves,
 learning rate 0.05, a 0.3 feature and 0.7 row sample): alone 90.77 % at 2.5x the CPU, its
 probabilities blended with the forest's at a weight of 0.2-0.3: 91.48 % (0.4: 91.28 %, 0.5:
-91.11 %), grouped not measured; cross-correlations of current with acceleration (lags 0-2) and with
+91.11 %), grouped not measured; transductive self-training (every window start of the fold's test
+partitions that the forest gives a probability of at least 0.9 or 0.7, with that label, joins the
+training rows and the forest is fitted again, 2x the CPU): 91.27 and 91.45 %; cross-correlations of current with acceleration (lags 0-2) and with
 speed, per side and summed: 91.36 %; a copy of every training run with dequantisation noise (±0.065
 A on non-zero currents, ±0.5/127 m/s on non-zero speeds) added to the training rows: 91.23 %, 2.3x
 the CPU; a small 1-D CNN (PyTorch, three convolutions over 17 channels computed from the window's

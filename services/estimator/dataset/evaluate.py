@@ -37,30 +37,30 @@ published, 48.9 % grouped); a second forest on 10-sample windows scoring each te
 10-sample sub-windows, blended: 91.38-91.42 %, grouped 75.2-75.4 %, 2.1x the CPU, no more than a
 second 11-sample forest of another seed averaged in (91.28 %); LightGBM (600 trees, 63 leaves,
 learning rate 0.05, a 0.3 feature and 0.7 row sample): alone 90.77 % at 2.5x the CPU, its
-probabilities blended with the forest's at a weight of 0.2-0.3: 91.48 % (0.4: 91.28 %, 0.5:
-91.11 %), grouped not measured; transductive self-training (every window start of the fold's test
+probabilities blended with the forest's at a weight of 0.2-0.3: 91.48 % (0.4: 91.28 %, 0.5: 91.11
+%), grouped not measured; transductive self-training (every window start of the fold's test
 partitions that the forest gives a probability of at least 0.9 or 0.7, with that label, joins the
-training rows and the forest is fitted again, 2x the CPU): 91.27 and 91.45 %; cross-correlations of current with acceleration (lags 0-2) and with
-speed, per side and summed: 91.36 %; a copy of every training run with dequantisation noise (±0.065
-A on non-zero currents, ±0.5/127 m/s on non-zero speeds) added to the training rows: 91.23 %, 2.3x
-the CPU; a small 1-D CNN (PyTorch, three convolutions over 17 channels computed from the window's
-own 11 samples: currents, speeds, their sums and differences, accelerations, rolling torque, 0 A
-flags; dequantisation noise as augmentation; early stopping on an inner split of the training
-partitions, grouped by run for the grouped protocol): alone 89.06 % published, 66.00 % grouped; with
-these features joined at its dense layer 89.52 / 66.73 % (three nets averaged 90.41 / 68.63 %);
-blended with the forest at a weight chosen on the inner split 91.25-91.80 % published but grouped
-75.50 -> 72.75-73.92 % (a weight of 0.25 chosen on the test folds themselves: at most 91.89 /
-75.07 %). With the placed windows, against 90.67 %: per-side quantisation and robust statistics
-(distinct speed and current levels, constant-speed runs, sign reversals of the speed derivative and
-of current steps, samples at 0 A and at the 0.59 A bias, skew, kurtosis, MAD, jerk: 90.72 %);
-acceleration-conditioned features (mean current on steady, accelerating and decelerating samples per
-side, the intercept and slope of current against speed change: 90.72 %); pairwise forests for the
-most confused pairs, applied when the main forest's top two are that pair (90.60 %); per-class
-log-probability offsets fitted by an inner 3-fold over the training partitions (90.86 %); a forest
-over every 3-sample sub-window, its mean log-probability blended in (90.36-90.70 %); an RBF SVM on
-quantile-scaled features (89.07 %, 90.18 % blended). The true class is among the forest's two most
-probable in 97.4 % of windows; class offsets tuned on the test folds themselves add at most 0.1
-point more.
+training rows and the forest is fitted again, 2x the CPU): 91.27 and 91.45 %; cross-correlations of
+current with acceleration (lags 0-2) and with speed, per side and summed: 91.36 %; a copy of every
+training run with dequantisation noise (±0.065 A on non-zero currents, ±0.5/127 m/s on non-zero
+speeds) added to the training rows: 91.23 %, 2.3x the CPU; a small 1-D CNN (PyTorch, three
+convolutions over 17 channels computed from the window's own 11 samples: currents, speeds, their
+sums and differences, accelerations, rolling torque, 0 A flags; dequantisation noise as
+augmentation; early stopping on an inner split of the training partitions, grouped by run for the
+grouped protocol): alone 89.06 % published, 66.00 % grouped; with these features joined at its dense
+layer 89.52 / 66.73 % (three nets averaged 90.41 / 68.63 %); blended with the forest at a weight
+chosen on the inner split 91.25-91.80 % published but grouped 75.50 -> 72.75-73.92 % (a weight of
+0.25 chosen on the test folds themselves: at most 91.89 / 75.07 %). With the placed windows, against
+90.67 %: per-side quantisation and robust statistics (distinct speed and current levels,
+constant-speed runs, sign reversals of the speed derivative and of current steps, samples at 0 A and
+at the 0.59 A bias, skew, kurtosis, MAD, jerk: 90.72 %); acceleration-conditioned features (mean
+current on steady, accelerating and decelerating samples per side, the intercept and slope of
+current against speed change: 90.72 %); pairwise forests for the most confused pairs, applied when
+the main forest's top two are that pair (90.60 %); per-class log-probability offsets fitted by an
+inner 3-fold over the training partitions (90.86 %); a forest over every 3-sample sub-window, its
+mean log-probability blended in (90.36-90.70 %); an RBF SVM on quantile-scaled features (89.07 %,
+90.18 % blended). The true class is among the forest's two most probable in 97.4 % of windows; class
+offsets tuned on the test folds themselves add at most 0.1 point more.
 
 Everything below this paragraph was measured before the rotor's reflected inertia joined the
 inertial torque (``features.inertia_matrix_kgm2``), against the figures of then (published 90.69 %,
